@@ -1,0 +1,203 @@
+"""Replay buffer that keeps every step in order, with the recurrent state, for replaying windows."""
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_remaster.common.type_aliases import SequenceReplayBufferSamples
+
+
+class SequenceReplayBuffer(ReplayBuffer):
+    """
+    SB3 replay buffer that also stores, for every step, the recurrent state that produced the
+    action, the episode-start flag and the behaviour policy's log-density of the action, and samples
+    windows of consecutive steps of one env (the paper's "dispersed replay").
+
+    Layout: as in ``ReplayBuffer``, row ``pos`` holds one step of every env, so each env column is
+    that env's time stream. ``rnn_states[i][row, env]`` is tensor ``i`` of the state *after* the
+    network consumed ``observations[row, env]``: the state that produced ``actions[row, env]``.
+
+    Sampling (what the original's padding of L-1 slots after each episode achieves, without
+    spending capacity on padding): a window of ``sequence_length`` steps starts at a uniformly drawn
+    step of one env column, and positions past the episode's last step or past the write head are
+    masked out. A start at an episode's first step is drawn ``sequence_length`` times as often and
+    then keeps a uniformly drawn length 1..L. Together this trains every stored transition in the
+    same expected number of windows, and every window starts either from a zero state (episode
+    start) or from the stored state of the step before it. Windows never cross an episode boundary
+    or the write head, and never start at the oldest stored step unless it begins an episode (its
+    predecessor is gone).
+
+    :param buffer_size: Max number of steps stored, over all envs (as in SB3).
+    :param observation_space: Observation space (a ``Box``).
+    :param action_space: Action space.
+    :param state_sizes: Size of each tensor of the recurrent state (``RecurrentCore.state_sizes``).
+    :param sequence_length: Length L of the sampled windows (paper: 25).
+    :param device: PyTorch device for the sampled tensors.
+    :param n_envs: Number of parallel environments.
+    :param optimize_memory_usage: Not supported (next observations are needed per row); must be False.
+    :param handle_timeout_termination: Treat time-outs as non-terminal (bootstrap), see SB3 issue #284.
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        state_sizes: tuple[int, ...],
+        sequence_length: int = 25,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+    ) -> None:
+        if not isinstance(observation_space, spaces.Box):
+            raise ValueError(f"SequenceReplayBuffer needs a Box observation_space, got {observation_space}")
+        if optimize_memory_usage:
+            raise ValueError("optimize_memory_usage=True is not supported by SequenceReplayBuffer; use False")
+        if not (isinstance(sequence_length, (int, np.integer)) and sequence_length >= 1):
+            raise ValueError(f"sequence_length must be an integer >= 1, got {sequence_length!r}")
+        if buffer_size // n_envs < sequence_length:
+            raise ValueError(
+                f"buffer_size ({buffer_size}) must hold at least one window of sequence_length "
+                f"({sequence_length}) steps per env (n_envs={n_envs}): use buffer_size >= {sequence_length * n_envs}"
+            )
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=False,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self.sequence_length = int(sequence_length)
+        self.state_sizes = tuple(int(size) for size in state_sizes)
+        self.rnn_states = tuple(
+            np.zeros((self.buffer_size, self.n_envs, size), dtype=np.float32) for size in self.state_sizes
+        )
+        self.episode_starts = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        self.behaviour_log_probs = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+
+    def add(  # type: ignore[override]
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+        rnn_state: tuple[np.ndarray, ...],
+        episode_start: np.ndarray,
+        behaviour_log_prob: np.ndarray,
+    ) -> None:
+        """
+        Store one step of every env.
+
+        :param rnn_state: The state that produced ``action``, each tensor (n_envs, size_i).
+        :param episode_start: (n_envs,) True where ``obs`` is the first observation of an episode.
+        :param behaviour_log_prob: (n_envs,) log-density of ``action`` under the behaviour policy.
+        """
+        if len(rnn_state) != len(self.rnn_states):
+            raise ValueError(f"rnn_state must have {len(self.rnn_states)} tensors, got {len(rnn_state)}")
+        for storage, tensor in zip(self.rnn_states, rnn_state):
+            storage[self.pos] = tensor
+        self.episode_starts[self.pos] = episode_start
+        self.behaviour_log_probs[self.pos] = behaviour_log_prob
+        super().add(obs, next_obs, action, reward, done, infos)  # writes row `pos`, then advances it
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> SequenceReplayBufferSamples:  # type: ignore[override]
+        """
+        Sample windows.
+
+        :param batch_size: Number of **windows** (sequences), each of ``sequence_length`` steps; the
+            paper's 16 sequences of 25 steps are ``batch_size=16``.
+        :param env: VecNormalize to normalise the observations and rewards at sample time.
+        """
+        if not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        n_stored = self.buffer_size if self.full else self.pos
+        oldest = self.pos if self.full else 0
+        if n_stored == 0:
+            raise RuntimeError("Cannot sample from an empty SequenceReplayBuffer")
+        starts, env_indices, lengths = self._sample_window_starts(batch_size, n_stored, oldest)
+        return self._get_windows(starts, env_indices, lengths, n_stored, oldest, env)
+
+    def _sample_window_starts(
+        self, n_windows: int, n_stored: int, oldest: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Draw window starts (as ages: 0 = oldest stored step) by rejection, see the class docstring."""
+        seq_len = self.sequence_length
+        ages, envs, lengths = [], [], []
+        n_found = 0
+        for _ in range(10_000):
+            n_candidates = 4 * n_windows * seq_len
+            age = np.random.randint(0, n_stored, size=n_candidates)
+            env_index = np.random.randint(0, self.n_envs, size=n_candidates)
+            is_start = self.episode_starts[(oldest + age) % self.buffer_size, env_index]
+            # An episode start has weight L (accepted always), any other step weight 1 (accepted
+            # with probability 1/L) and needs its predecessor, so it cannot be the oldest step.
+            accept = is_start | ((np.random.randint(0, seq_len, size=n_candidates) == 0) & (age > 0))
+            length = np.where(is_start, np.random.randint(1, seq_len + 1, size=n_candidates), seq_len)
+            ages.append(age[accept])
+            envs.append(env_index[accept])
+            lengths.append(length[accept])
+            n_found += int(accept.sum())
+            if n_found >= n_windows:
+                return (
+                    np.concatenate(ages)[:n_windows],
+                    np.concatenate(envs)[:n_windows],
+                    np.concatenate(lengths)[:n_windows],
+                )
+        raise RuntimeError(
+            "SequenceReplayBuffer found no valid window start: it holds only the middle of an episode "
+            "whose first step is gone; add more steps before sampling"
+        )
+
+    def _get_windows(  # type: ignore[override]
+        self,
+        start_ages: np.ndarray,
+        env_indices: np.ndarray,
+        lengths: np.ndarray,
+        n_stored: int,
+        oldest: int,
+        env: VecNormalize | None = None,
+    ) -> SequenceReplayBufferSamples:
+        seq_len = self.sequence_length
+        offsets = np.arange(seq_len)[:, None]
+        ages = start_ages[None, :] + offsets  # (seq_len, n_seq)
+        inside = ages < n_stored  # positions not past the write head
+        rows = (oldest + np.minimum(ages, n_stored - 1)) % self.buffer_size
+        episode_ends = self.dones[rows, env_indices] > 0  # dones include time-outs
+        # Mask past the episode's last step: a position is live if no episode end lies before it.
+        ended_before = np.zeros_like(episode_ends)
+        ended_before[1:] = np.cumsum(episode_ends[:-1], axis=0) > 0
+        mask = inside & ~ended_before & (offsets < lengths[None, :])
+
+        start_rows = rows[0]
+        previous_rows = (start_rows - 1) % self.buffer_size
+        starts_episode = self.episode_starts[start_rows, env_indices][:, None]
+        initial_states = tuple(
+            np.where(starts_episode, 0.0, storage[previous_rows, env_indices]) for storage in self.rnn_states
+        )
+        next_initial_states = tuple(storage[start_rows, env_indices] for storage in self.rnn_states)
+
+        terminal = self.dones[rows, env_indices] * (1.0 - self.timeouts[rows, env_indices])
+        data = (
+            self._normalize_obs(self.observations[rows, env_indices], env),
+            self.actions[rows, env_indices],
+            self._normalize_obs(self.next_observations[rows, env_indices], env),
+            terminal,
+            self._normalize_reward(self.rewards[rows, env_indices], env),
+            mask,
+            self.behaviour_log_probs[rows, env_indices],
+        )
+        tensors = tuple(self.to_torch(np.asarray(array, dtype=np.float32)) for array in data)
+        return SequenceReplayBufferSamples(
+            *tensors,
+            initial_states=tuple(self.to_torch(state.astype(np.float32)) for state in initial_states),
+            next_initial_states=tuple(self.to_torch(state) for state in next_initial_states),
+        )

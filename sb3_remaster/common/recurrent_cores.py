@@ -1,0 +1,229 @@
+"""
+Recurrent cores of the ReMASTER policy: the multiple-timescale stochastic RNN (MTSRNN) of the paper
+and the LSTM baseline. Both expose the same small interface so that the policy, the replay buffer
+and the algorithm never depend on which one is used:
+
+- ``level_sizes``: units per level (the value heads attach to each level, the policy to level 1);
+- ``timescales``: one tau per level (the algorithm derives each level's discount from it);
+- ``state_sizes``: sizes of the tensors of the recurrent state (a tuple, see ``RNNState``);
+- ``initial_state(batch_size)``: zeros, the state at every episode start;
+- ``forward(x, state, deterministic, noise)``: run a time-major sequence, return every level's
+  output at every step and the final state.
+"""
+
+import math
+from collections.abc import Sequence
+
+import torch as th
+from torch import nn
+
+from sb3_remaster.common.type_aliases import RNNState
+
+
+class RecurrentCore(nn.Module):
+    """Base class of the recurrent cores: holds the shared interface and the zero initial state."""
+
+    level_sizes: tuple[int, ...]
+    timescales: tuple[float, ...]
+    state_sizes: tuple[int, ...]
+    #: Multiplies every level's neuronal noise std; the algorithm anneals it per episode.
+    noise_multiplier: float = 1.0
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.level_sizes)
+
+    def initial_state(self, batch_size: int, device: th.device | str = "cpu") -> RNNState:
+        return tuple(th.zeros(batch_size, size, device=device) for size in self.state_sizes)
+
+    def forward(
+        self,
+        x: th.Tensor,
+        state: RNNState,
+        deterministic: bool = False,
+        noise: Sequence[th.Tensor | None] | None = None,
+    ) -> tuple[tuple[th.Tensor, ...], RNNState]:
+        raise NotImplementedError
+
+
+class MTSRNN(RecurrentCore):
+    """
+    Multiple-timescale stochastic RNN (paper Section 2, ``../shared/spec/original-code.md`` 2.1).
+
+    Level ``l`` is a leaky integrator with timescale ``tau_l``::
+
+        u_l(t) = (1 - 1/tau_l) u_l(t-1) + 1/tau_l (W_rec c_l(t-1) + W_up c_{l-1}(t) + W_down c_{l+1}(t-1) + b_l)
+        c_l(t) = tanh(u_l(t) + sigma_l * eps),  eps ~ N(0, I)
+
+    Level 1 (index 0) also receives the observation; the bottom-up input comes from the same step,
+    the top-down input from the previous step. The integrator carries the noise-free ``u``; the
+    noise reaches ``u`` only through ``c`` fed back. The state is ``(c_1, u_1, c_2, u_2, ...)``.
+
+    :param input_dim: Size of the (flattened) observation.
+    :param level_sizes: Units per level, lowest first (paper: 100, 50).
+    :param timescales: tau per level, each >= 1 (paper: 2, 8).
+    :param noise_std: Std of the neuronal noise inside tanh, one value for all levels or one per
+        level (0 switches a level's noise off). It is multiplied by ``noise_multiplier``.
+    :param input_weight_std: Std of the truncated normal (cut at 2 std) of the input weights.
+    :param weight_init_range: Recurrent and inter-level weights start uniform in +-this value.
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        level_sizes: Sequence[int] = (100, 50),
+        timescales: Sequence[float] = (2.0, 8.0),
+        noise_std: float | Sequence[float] = 0.2,
+        input_weight_std: float = 0.5,
+        weight_init_range: float = 0.05,
+    ) -> None:
+        super().__init__()
+        level_sizes = tuple(int(size) for size in level_sizes)
+        timescales = tuple(float(tau) for tau in timescales)
+        if isinstance(noise_std, (int, float)):
+            noise_std = (float(noise_std),) * len(level_sizes)
+        noise_std = tuple(float(std) for std in noise_std)
+        if len(level_sizes) < 1 or any(size < 1 for size in level_sizes):
+            raise ValueError(f"level_sizes must be one or more positive integers, got {level_sizes}")
+        if len(timescales) != len(level_sizes) or len(noise_std) != len(level_sizes):
+            raise ValueError(
+                "level_sizes, timescales and noise_std must have one entry per level, got "
+                f"level_sizes={level_sizes}, timescales={timescales}, noise_std={noise_std}"
+            )
+        if any(not tau >= 1.0 for tau in timescales):
+            raise ValueError(f"timescales must all be >= 1 (tau = 1 is a plain RNN), got {timescales}")
+        if any(not std >= 0.0 for std in noise_std):
+            raise ValueError(f"noise_std must all be >= 0, got {noise_std}")
+        self.level_sizes = level_sizes
+        self.timescales = timescales
+        self.noise_std = noise_std
+        self.state_sizes = tuple(size for size in level_sizes for _ in ("c", "u"))
+
+        n_levels = len(level_sizes)
+        self.input_weight = nn.Parameter(th.empty(input_dim, level_sizes[0]))
+        self.recurrent_weights = nn.ParameterList(nn.Parameter(th.empty(size, size)) for size in level_sizes)
+        # bottom_up_weights[l - 1]: level l-1 -> level l;  top_down_weights[l]: level l+1 -> level l
+        self.bottom_up_weights = nn.ParameterList(
+            nn.Parameter(th.empty(level_sizes[l - 1], level_sizes[l])) for l in range(1, n_levels)
+        )
+        self.top_down_weights = nn.ParameterList(
+            nn.Parameter(th.empty(level_sizes[l + 1], level_sizes[l])) for l in range(n_levels - 1)
+        )
+        self.biases = nn.ParameterList(nn.Parameter(th.zeros(size)) for size in level_sizes)
+
+        # Initialisation of the original code (spec 2.1): truncated normal inputs, small uniform rest.
+        nn.init.trunc_normal_(self.input_weight, std=input_weight_std, a=-2 * input_weight_std, b=2 * input_weight_std)
+        for weight in (*self.recurrent_weights, *self.bottom_up_weights, *self.top_down_weights):
+            nn.init.uniform_(weight, -weight_init_range, weight_init_range)
+
+    def _level_weights(self, level: int) -> th.Tensor:
+        """Weights of level ``level`` stacked in the order of its inputs [c_below(t), c_own(t-1), c_above(t-1)]."""
+        parts = []
+        if level > 0:
+            parts.append(self.bottom_up_weights[level - 1])
+        parts.append(self.recurrent_weights[level])
+        if level < self.n_levels - 1:
+            parts.append(self.top_down_weights[level])
+        return th.cat(parts, dim=0)
+
+    def forward(
+        self,
+        x: th.Tensor,
+        state: RNNState,
+        deterministic: bool = False,
+        noise: Sequence[th.Tensor | None] | None = None,
+    ) -> tuple[tuple[th.Tensor, ...], RNNState]:
+        """
+        :param x: Observations, (seq_len, batch, input_dim).
+        :param state: ``(c_1, u_1, ..., c_L, u_L)``, each (batch, size_l).
+        :param deterministic: Switch the neuronal noise off.
+        :param noise: Optional standard-normal draws, one (seq_len, batch, size_l) tensor (or None) per
+            level, to make a pass reproducible; drawn fresh when not given.
+        :return: Every level's output c, each (seq_len, batch, size_l), and the final state.
+        """
+        seq_len, batch_size = x.shape[:2]
+        n_levels = self.n_levels
+        c = list(state[0::2])
+        u = list(state[1::2])
+        weights = [self._level_weights(level) for level in range(n_levels)]
+        leak = [1.0 / tau for tau in self.timescales]
+        # Input projection of the whole window in one product: (seq_len, batch, size_1)
+        input_drive = th.addmm(self.biases[0], x.reshape(seq_len * batch_size, -1), self.input_weight)
+        input_drive = input_drive.view(seq_len, batch_size, -1)
+
+        scaled_noise: list[th.Tensor | None] = []
+        for level in range(n_levels):
+            std = 0.0 if deterministic else self.noise_std[level] * self.noise_multiplier
+            if std == 0.0:
+                scaled_noise.append(None)
+            else:
+                draw = None if noise is None else noise[level]
+                if draw is None:
+                    draw = th.randn(seq_len, batch_size, self.level_sizes[level], device=x.device)
+                scaled_noise.append(draw * std)
+
+        outputs: list[list[th.Tensor]] = [[] for _ in range(n_levels)]
+        for t in range(seq_len):
+            for level in range(n_levels):
+                inputs = c[max(level - 1, 0) : level + 2]  # [c_below (already this step), c_own, c_above]
+                recurrent_input = th.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0]
+                bias = input_drive[t] if level == 0 else self.biases[level]
+                drive = th.addmm(bias, recurrent_input, weights[level])
+                u[level] = th.lerp(u[level], drive, leak[level])
+                level_noise = scaled_noise[level]
+                c[level] = th.tanh(u[level] if level_noise is None else u[level] + level_noise[t])
+                outputs[level].append(c[level])
+        new_state = tuple(tensor for level in range(n_levels) for tensor in (c[level], u[level]))
+        return tuple(th.stack(level_outputs) for level_outputs in outputs), new_state
+
+
+class LSTMCore(RecurrentCore):
+    """
+    Single-layer LSTM baseline (spec 2.2): the state is ``(h, c)``, the only level's output is ``h``.
+    It has no neuronal noise. Initialised like TF1's ``BasicLSTMCell``: Glorot-uniform kernel, zero
+    bias, forget-gate bias +1.
+
+    :param input_dim: Size of the (flattened) observation.
+    :param hidden_size: Units of the LSTM (paper: 75).
+    :param timescale: Only sets the discount, gamma = 1 - K / timescale. The default sqrt(2 * 8) = 4
+        is the geometric mean of the MTSRNN's timescales and gives the original's gamma of 0.96.
+    """
+
+    def __init__(self, input_dim: int, hidden_size: int = 75, timescale: float = 4.0) -> None:
+        super().__init__()
+        if hidden_size < 1:
+            raise ValueError(f"level_sizes for rnn_type='lstm' must be one positive size, got {hidden_size}")
+        if not timescale >= 1.0:
+            raise ValueError(f"timescales must all be >= 1, got {timescale}")
+        self.level_sizes = (int(hidden_size),)
+        self.timescales = (float(timescale),)
+        self.state_sizes = (int(hidden_size), int(hidden_size))
+        self.lstm = nn.LSTM(input_dim, hidden_size)
+        # PyTorch gate order is (input, forget, cell, output); TF1 initialises the joint kernel
+        # [(input + hidden) x 4 hidden] Glorot-uniform.
+        limit = math.sqrt(6.0 / (input_dim + hidden_size + 4 * hidden_size))
+        with th.no_grad():
+            nn.init.uniform_(self.lstm.weight_ih_l0, -limit, limit)
+            nn.init.uniform_(self.lstm.weight_hh_l0, -limit, limit)
+            self.lstm.bias_ih_l0.zero_()
+            self.lstm.bias_hh_l0.zero_()
+            self.lstm.bias_hh_l0[hidden_size : 2 * hidden_size] = 1.0
+
+    def forward(
+        self,
+        x: th.Tensor,
+        state: RNNState,
+        deterministic: bool = False,
+        noise: Sequence[th.Tensor | None] | None = None,
+    ) -> tuple[tuple[th.Tensor, ...], RNNState]:
+        """
+        :param x: Observations, (seq_len, batch, input_dim).
+        :param state: ``(h, c)``, each (batch, hidden_size).
+        :param deterministic: Ignored (the LSTM has no neuronal noise).
+        :param noise: Ignored.
+        :return: ``(h for every step,)`` with shape (seq_len, batch, hidden_size), and the final ``(h, c)``.
+        """
+        h, c = state
+        # nn.LSTM wants (n_layers, batch, hidden) states
+        output, (h_n, c_n) = self.lstm(x, (h.unsqueeze(0).contiguous(), c.unsqueeze(0).contiguous()))
+        return (output,), (h_n.squeeze(0), c_n.squeeze(0))

@@ -1,0 +1,227 @@
+"""The ReMASTER policy: a recurrent core, a value head per level and a Gaussian policy head."""
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.sb2_compat.rmsprop_tf_like import RMSpropTFLike
+from stable_baselines3.common.type_aliases import Schedule
+from torch import nn
+
+from sb3_remaster.common.recurrent_cores import LSTMCore, MTSRNN, RecurrentCore
+from sb3_remaster.common.type_aliases import RNNState
+
+RNN_TYPES = ("mtsrnn", "lstm")
+
+
+class ReMASTERPolicy(BasePolicy):
+    """
+    Recurrent actor-critic of ReMASTER. A recurrent core (the MTSRNN, or an LSTM for the baseline)
+    feeds a linear value head on every level and the Gaussian policy mean ``tanh(W c_1 + b)`` on
+    the lowest level. The action std is not learned: it is the algorithm's annealed exploration
+    scale (``action_std``).
+
+    Two optimisers, both over **all** parameters as in the original code (spec 3.5): the critic
+    loss trains the core and the value heads, the actor loss the core and the policy head; each
+    keeps its own RMSProp statistics.
+
+    :param observation_space: Observation space (a ``Box``; flattened before the core).
+    :param action_space: Action space (a ``Box``).
+    :param lr_schedule: Learning-rate schedule; the algorithm sets each optimiser's rate before a step.
+    :param rnn_type: ``"mtsrnn"`` (the paper's network) or ``"lstm"`` (the baseline).
+    :param level_sizes: Units per level, lowest first. Default (100, 50) for the MTSRNN and (75,)
+        for the LSTM, which has exactly one level.
+    :param timescales: tau per level, each >= 1. Default (2, 8); for the LSTM (4,), which only sets
+        its discount (1 - 0.16 / 4 = 0.96, as the original).
+    :param noise_std: Neuronal noise std inside tanh, one value or one per level, before annealing
+        (default 0.2; 0 switches a level's noise off). The LSTM has none (default 0; anything else
+        is an error).
+    :param optimizer_class: Optimiser of both losses. Default: SB3's ``RMSpropTFLike``, which matches
+        TF1's RMSProp (mean square starts at 1, epsilon inside the root).
+    :param optimizer_kwargs: Extra arguments of the optimiser. Default ``alpha=0.99, eps=1e-10``.
+    """
+
+    core: RecurrentCore
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        rnn_type: str = "mtsrnn",
+        level_sizes: Sequence[int] | None = None,
+        timescales: Sequence[float] | None = None,
+        noise_std: float | Sequence[float] | None = None,
+        optimizer_class: type[th.optim.Optimizer] = RMSpropTFLike,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        if not isinstance(observation_space, spaces.Box):
+            raise ValueError(f"ReMASTERPolicy needs a Box observation_space, got {observation_space}")
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"ReMASTERPolicy needs a Box action_space, got {action_space}")
+        if rnn_type not in RNN_TYPES:
+            raise ValueError(f"rnn_type must be one of {RNN_TYPES}, got {rnn_type!r}")
+        if optimizer_kwargs is None:
+            optimizer_kwargs = dict(alpha=0.99, eps=1e-10)
+        super().__init__(
+            observation_space,
+            action_space,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=True,  # the mean is tanh-bounded: predict() rescales it to the action bounds
+        )
+        self.rnn_type = rnn_type
+        self.level_sizes = level_sizes
+        self.timescales = timescales
+        self.noise_std = noise_std
+        #: Std of the Gaussian exploration in stochastic ``predict``; the algorithm keeps it on schedule.
+        self.action_std = 0.0
+        self._build(lr_schedule)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        input_dim = int(np.prod(self.observation_space.shape))
+        action_dim = int(np.prod(self.action_space.shape))
+        if self.rnn_type == "mtsrnn":
+            self.core = MTSRNN(
+                input_dim,
+                level_sizes=(100, 50) if self.level_sizes is None else self.level_sizes,
+                timescales=(2.0, 8.0) if self.timescales is None else self.timescales,
+                noise_std=0.2 if self.noise_std is None else self.noise_std,
+            )
+        else:
+            sizes = (75,) if self.level_sizes is None else tuple(self.level_sizes)
+            taus = (4.0,) if self.timescales is None else tuple(self.timescales)
+            if len(sizes) != 1 or len(taus) != 1:
+                raise ValueError(
+                    f"rnn_type='lstm' has one level: level_sizes and timescales need one entry, got {sizes}, {taus}"
+                )
+            if self.noise_std not in (None, 0, 0.0, (0.0,), [0.0]):
+                raise ValueError(f"rnn_type='lstm' has no neuronal noise: noise_std must be 0, got {self.noise_std}")
+            self.core = LSTMCore(input_dim, hidden_size=sizes[0], timescale=taus[0])
+        self.value_heads = nn.ModuleList(nn.Linear(size, 1) for size in self.core.level_sizes)
+        self.action_head = nn.Linear(self.core.level_sizes[0], action_dim)
+        with th.no_grad():
+            for head in (*self.value_heads, self.action_head):
+                if self.rnn_type == "mtsrnn":  # U(+-0.05) in the original, zeros for its LSTM (spec 2.1, 2.2)
+                    nn.init.uniform_(head.weight, -0.05, 0.05)
+                    nn.init.uniform_(head.bias, -0.05, 0.05)
+                else:
+                    head.weight.zero_()
+                    head.bias.zero_()
+        self.critic_optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.actor_optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            rnn_type=self.rnn_type,
+            level_sizes=self.level_sizes,
+            timescales=self.timescales,
+            noise_std=self.noise_std,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+        )
+        return data
+
+    @property
+    def state_sizes(self) -> tuple[int, ...]:
+        return self.core.state_sizes
+
+    def initial_state(self, batch_size: int) -> RNNState:
+        """The zero state of every episode start, each tensor (batch_size, size_i)."""
+        return self.core.initial_state(batch_size, self.device)
+
+    def forward_sequence(
+        self,
+        observations: th.Tensor,
+        state: RNNState,
+        deterministic: bool = False,
+        noise: Sequence[th.Tensor | None] | None = None,
+    ) -> tuple[th.Tensor, th.Tensor, RNNState]:
+        """
+        Run a window through the network.
+
+        :param observations: (seq_len, batch, *obs_shape)
+        :param state: Initial state, each tensor (batch, size_i).
+        :param deterministic: Switch the neuronal noise off.
+        :param noise: Optional standard-normal neuronal noise per level (see ``MTSRNN.forward``).
+        :return: values (n_levels, seq_len, batch), action means (seq_len, batch, action_dim) in
+            [-1, 1], and the final state.
+        """
+        seq_len, batch_size = observations.shape[:2]
+        x = observations.reshape(seq_len, batch_size, -1).float()
+        level_outputs, final_state = self.core(x, state, deterministic=deterministic, noise=noise)
+        values = th.stack([head(output).squeeze(-1) for head, output in zip(self.value_heads, level_outputs)])
+        means = th.tanh(self.action_head(level_outputs[0]))
+        return values, means, final_state
+
+    def forward(
+        self, observation: th.Tensor, state: RNNState, episode_starts: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, RNNState]:
+        """
+        One step for a batch of envs: zero the state where an episode starts, then act.
+
+        :param observation: (batch, *obs_shape)
+        :param state: State before this step, each tensor (batch, size_i).
+        :param episode_starts: (batch,) 1 where ``observation`` is the first of an episode.
+        :param deterministic: Switch the neuronal noise off.
+        :return: action means (batch, action_dim) in [-1, 1] and the new state (the one that produced them).
+        """
+        keep = (1.0 - episode_starts.float()).unsqueeze(-1)
+        state = tuple(tensor * keep for tensor in state)
+        _, means, new_state = self.forward_sequence(observation.unsqueeze(0), state, deterministic=deterministic)
+        return means[0], new_state
+
+    def _predict(  # type: ignore[override]
+        self, observation: th.Tensor, state: RNNState, episode_starts: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, RNNState]:
+        means, new_state = self(observation, state, episode_starts, deterministic)
+        if deterministic or self.action_std == 0.0:
+            return means, new_state
+        return means + self.action_std * th.randn_like(means), new_state
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """
+        Get the action for an observation and the recurrent state, in the style of RecurrentPPO.
+
+        ``deterministic=True`` gives the policy mean with the neuronal noise off. Otherwise the mean
+        of a noisy pass plus Gaussian noise of the current exploration scale (the OU correlation of
+        training is not kept across calls). Actions are rescaled to the bounds and clipped to them.
+
+        :param observation: The observation, one env or a batch of envs.
+        :param state: The state returned by the previous call; ``None`` means zeros.
+        :param episode_start: Per env, True where ``observation`` starts an episode (state is zeroed).
+        :param deterministic: Whether to return deterministic actions.
+        :return: The actions and the new state (a tuple of arrays, each (n_envs, size_i)).
+        """
+        self.set_training_mode(False)
+        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        n_envs = obs_tensor.shape[0]
+        if state is None:
+            state_tensors = self.initial_state(n_envs)
+        else:
+            if len(state) != len(self.state_sizes):
+                raise ValueError(f"state must be a tuple of {len(self.state_sizes)} arrays, got {len(state)}")
+            state_tensors = tuple(th.as_tensor(np.asarray(s), dtype=th.float32, device=self.device) for s in state)
+        if episode_start is None:
+            episode_start = np.zeros(n_envs, dtype=bool)
+        starts = th.as_tensor(np.asarray(episode_start, dtype=np.float32).reshape(n_envs), device=self.device)
+        with th.no_grad():
+            actions, new_state = self._predict(obs_tensor, state_tensors, starts, deterministic)
+        actions_np = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
+        actions_np = np.clip(self.unscale_action(actions_np), self.action_space.low, self.action_space.high)
+        if not vectorized_env:
+            actions_np = actions_np.squeeze(axis=0)
+        return actions_np, tuple(tensor.cpu().numpy() for tensor in new_state)
+
+
+MtsrnnPolicy = ReMASTERPolicy

@@ -1,0 +1,577 @@
+"""ReMASTER: Recurrent Multi-timescale Actor-critic with STochastic Experience Replay (Han, Doya & Tani)."""
+
+import math
+from collections.abc import Sequence
+from copy import deepcopy
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback, ProgressBarCallback
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import FloatSchedule, obs_as_tensor, update_learning_rate
+
+from sb3_remaster.common.buffers import SequenceReplayBuffer
+from sb3_remaster.common.noise import AnnealedOUNoise
+from sb3_remaster.common.type_aliases import RNNState, SequenceReplayBufferSamples, TrainingTargets
+from sb3_remaster.remaster.policies import MtsrnnPolicy, ReMASTERPolicy
+
+SelfReMASTER = TypeVar("SelfReMASTER", bound="ReMASTER")
+
+#: Episodes of the paper's phase 1, the budget of ``learn()`` when none is given.
+PAPER_PHASE1_EPISODES = 12_000
+
+
+class EpisodeProgressBar(ProgressBarCallback):
+    """SB3's progress bar, counting episodes instead of steps (for episode budgets)."""
+
+    def __init__(self, max_episodes: int) -> None:
+        super().__init__()
+        self.max_episodes = max_episodes
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        self.pbar.reset(total=self.max_episodes)
+        self.pbar.set_description("episodes")
+
+    def _on_step(self) -> bool:
+        self.pbar.update(int(np.sum(self.locals["dones"])))
+        return True
+
+
+class ReMASTER(OffPolicyAlgorithm):
+    """
+    ReMASTER (Han, Doya & Tani): an off-policy advantage actor-critic for recurrent policies. Each
+    level of the multiple-timescale RNN has its own critic with discount ``gamma_l = 1 - K / tau_l``;
+    the actor follows ``rho * delta_1 * grad log pi`` with the importance ratio ``rho`` of the
+    current over the stored behaviour policy, truncated at ``rho_max``; the higher critics are
+    auxiliary losses that shape the shared network. Updates replay windows of stored steps from
+    the stored recurrent state with fresh neuronal noise ("stochastic experience replay"), with
+    truncated BPTT inside each window.
+
+    Defaults are the paper's settings as the authors' code runs them (``shared/spec/original-code.md``).
+    Exploration is built in: annealed OU action noise and annealed neuronal noise, both per episode.
+    Executed actions are the policy mean plus that noise and are **not** clipped to the action
+    bounds (as in the original); wrap the env in ``gymnasium.wrappers.ClipAction`` if it needs them
+    inside. During the warm-up the agent acts with its policy and noise (not uniformly at random)
+    and only collects.
+
+    :param policy: The policy model to use ("MtsrnnPolicy"; ``policy_kwargs=dict(rnn_type="lstm")``
+        for the LSTM baseline).
+    :param env: The environment to learn from (if registered in Gym, can be str).
+    :param learning_rate: Learning rate of the critic loss's optimiser (paper: 3e-4); a schedule
+        of the remaining progress also works.
+    :param actor_learning_rate: Learning rate of the actor loss's optimiser (paper: 1e-4).
+    :param buffer_size: Size of the replay buffer in steps (over all envs).
+    :param learning_starts: Steps of collection without training at the start of learning and of
+        every phase (``restart_schedules``), 2560 as the original.
+    :param batch_size: Number of **sequences** per update (paper: 16).
+    :param sequence_length: Length of every sequence, the truncated-BPTT window (paper: 25).
+    :param train_freq: Update the model every ``train_freq`` steps (paper: 2).
+    :param gradient_steps: Gradient steps after each rollout of ``train_freq`` steps.
+    :param discount_k: K of the per-level discounts ``gamma_l = 1 - K / tau_l`` (paper: 0.16).
+    :param gamma: Overrides the discounts: one value for every level or one per level. ``None``
+        derives them from the policy's timescales with ``discount_k``.
+    :param rho_max: Truncation of the importance ratio (16 in the original code; the paper's text
+        has no truncation, ``math.inf``).
+    :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
+        TD errors; the others regress on their own output of another noise draw, as the original
+        (spec 6, ``--singlev``).
+    :param critic_loss_scale: Multiplies the critic loss (beta_v = 1.5 in the original; with RMSProp
+        it matters only while the mean square is near its initial 1).
+    :param actor_loss_scale: Multiplies the actor loss (beta_a = 0.5 in the original).
+    :param action_noise_scale: Initial amplitude of the OU action noise above its floor (paper: 0.75).
+    :param action_noise_floor: Amplitude the action noise decays to (paper: 0.1).
+    :param action_noise_decay: Per-episode decay rate of the action noise, e = scale * exp(-decay *
+        episode) + floor (paper: 1/3000 in phase 1, 1/750 when relearning).
+    :param ou_theta: Mean reversion of the OU process (paper: 0.3).
+    :param ou_clip: The OU noise is clipped at this many amplitudes (original: 3).
+    :param behaviour_std_eps: Added to the amplitude where it serves as the Gaussian std of the
+        behaviour and current policies in the importance ratio (original: 1e-3).
+    :param neuronal_noise_decay: Per-episode decay of the neuronal noise, std = noise_std *
+        exp(-decay * episode), no floor (paper: 1/3000, then 1/750).
+    :param replay_buffer_kwargs: Keyword arguments of ``SequenceReplayBuffer``.
+    :param policy_kwargs: Arguments of the policy (``rnn_type``, ``level_sizes``, ``timescales``,
+        ``noise_std``, ...), see ``ReMASTERPolicy``.
+    :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
+        the reported success rate, mean episode length, and mean reward over
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param verbose: Verbosity level: 0 for no output, 1 for info messages (such as device or wrappers used), 2 for
+        debug messages
+    :param seed: Seed for the pseudo random generators
+    :param device: Device (cpu, cuda, ...) on which the code should be run.
+        Setting it to auto, the code will be run on the GPU if possible.
+    :param _init_setup_model: Whether or not to build the network at the creation of the instance
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MtsrnnPolicy": MtsrnnPolicy}
+    policy: ReMASTERPolicy
+    replay_buffer: SequenceReplayBuffer
+
+    def __init__(
+        self,
+        policy: str | type[ReMASTERPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        actor_learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 500_000,
+        learning_starts: int = 2560,
+        batch_size: int = 16,
+        sequence_length: int = 25,
+        train_freq: int | tuple[int, str] = 2,
+        gradient_steps: int = 1,
+        discount_k: float = 0.16,
+        gamma: float | Sequence[float] | None = None,
+        rho_max: float = 16.0,
+        single_value: bool = False,
+        critic_loss_scale: float = 1.5,
+        actor_loss_scale: float = 0.5,
+        action_noise_scale: float = 0.75,
+        action_noise_floor: float = 0.1,
+        action_noise_decay: float = 1.0 / 3000,
+        ou_theta: float = 0.3,
+        ou_clip: float = 3.0,
+        behaviour_std_eps: float = 1e-3,
+        neuronal_noise_decay: float = 1.0 / 3000,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            replay_buffer_class=SequenceReplayBuffer,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            support_multi_env=True,
+            supported_action_spaces=None,  # checked below, with a ValueError instead of SB3's assert
+        )
+        action_space = getattr(self, "action_space", None)  # unset when loading without an env
+        if action_space is not None and not isinstance(action_space, spaces.Box):
+            raise ValueError(f"ReMASTER needs a Box action space (continuous actions), got {action_space}")
+        self.gamma = gamma  # type: ignore[assignment]  # per level, resolved in _setup_model
+        self.actor_learning_rate = actor_learning_rate
+        self.sequence_length = sequence_length
+        self.discount_k = discount_k
+        self.rho_max = rho_max
+        self.single_value = single_value
+        self.critic_loss_scale = critic_loss_scale
+        self.actor_loss_scale = actor_loss_scale
+        self.action_noise_scale = action_noise_scale
+        self.action_noise_floor = action_noise_floor
+        self.action_noise_decay = action_noise_decay
+        self.ou_theta = ou_theta
+        self.ou_clip = ou_clip
+        self.behaviour_std_eps = behaviour_std_eps
+        self.neuronal_noise_decay = neuronal_noise_decay
+        # Where the noise schedules and the warm-up of the current phase began (restart_schedules)
+        self._schedule_start_episode = 0
+        self._warmup_start_timestep = 0
+        self._n_updates = 0
+        if _init_setup_model:
+            self._setup_model()
+
+    def _check_arguments(self) -> None:
+        def positive_int(name: str, value: Any) -> None:
+            if not (isinstance(value, (int, np.integer)) and value >= 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+
+        positive_int("batch_size", self.batch_size)
+        positive_int("sequence_length", self.sequence_length)
+        if not (isinstance(self.learning_starts, (int, np.integer)) and self.learning_starts >= 0):
+            raise ValueError(f"learning_starts must be an integer >= 0, got {self.learning_starts!r}")
+        if not self.rho_max >= 1.0:
+            raise ValueError(f"rho_max must be >= 1 (math.inf for no truncation), got {self.rho_max}")
+        for name in ("action_noise_scale", "action_noise_floor", "action_noise_decay", "neuronal_noise_decay"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.behaviour_std_eps > 0.0:
+            raise ValueError(f"behaviour_std_eps must be > 0, got {self.behaviour_std_eps}")
+        if not (self.action_noise_scale + self.action_noise_floor) > 0.0:
+            raise ValueError("action_noise_scale + action_noise_floor must be > 0 (the behaviour policy needs a std)")
+
+    def _setup_model(self) -> None:
+        self._check_arguments()
+        self._setup_lr_schedule()
+        self.actor_lr_schedule = FloatSchedule(self.actor_learning_rate)
+        self.set_random_seed(self.seed)
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
+        )
+        self.policy = self.policy.to(self.device)
+        if self.replay_buffer is None:
+            self.replay_buffer = SequenceReplayBuffer(
+                self.buffer_size,
+                self.observation_space,
+                self.action_space,
+                state_sizes=self.policy.state_sizes,
+                sequence_length=self.sequence_length,
+                device=self.device,
+                n_envs=self.n_envs,
+                **self.replay_buffer_kwargs,
+            )
+        self.level_gammas = self._resolve_gammas()
+        self._convert_train_freq()
+        self._noise_rng = np.random.default_rng(self.seed)
+        self._ou_noise = AnnealedOUNoise(
+            self.n_envs, int(np.prod(self.action_space.shape)), self.ou_theta, self.ou_clip, self._noise_rng
+        )
+        self._rollout_state: RNNState = self.policy.initial_state(self.n_envs)
+        self._apply_noise_schedules()
+
+    def _resolve_gammas(self) -> tuple[float, ...]:
+        n_levels = self.policy.core.n_levels
+        if self.gamma is None:
+            if not 0.0 < self.discount_k <= 1.0:
+                raise ValueError(f"discount_k must be in (0, 1], got {self.discount_k}")
+            gammas = tuple(1.0 - self.discount_k / tau for tau in self.policy.core.timescales)
+        elif isinstance(self.gamma, (int, float)):
+            gammas = (float(self.gamma),) * n_levels
+        else:
+            gammas = tuple(float(g) for g in self.gamma)
+        if len(gammas) != n_levels or any(not 0.0 <= g < 1.0 for g in gammas):
+            raise ValueError(f"gamma must be in [0, 1), one value or one per level ({n_levels}), got {self.gamma}")
+        return gammas
+
+    # ----- schedules -------------------------------------------------------------------------------
+    @property
+    def schedule_episode(self) -> int:
+        """Episodes finished since the noise schedules (re)started."""
+        return max(self._episode_num - self._schedule_start_episode, 0)
+
+    @property
+    def action_noise_amplitude(self) -> float:
+        """Current OU amplitude e = scale * exp(-decay * episode) + floor."""
+        decay = math.exp(-self.action_noise_decay * self.schedule_episode)
+        return self.action_noise_scale * decay + self.action_noise_floor
+
+    @property
+    def neuronal_noise_multiplier(self) -> float:
+        """Current factor exp(-decay * episode) on every level's neuronal noise std."""
+        return math.exp(-self.neuronal_noise_decay * self.schedule_episode)
+
+    def _apply_noise_schedules(self) -> None:
+        self.policy.core.noise_multiplier = self.neuronal_noise_multiplier
+        self.policy.action_std = self.action_noise_amplitude
+
+    def restart_schedules(
+        self, action_noise_decay: float | None = None, neuronal_noise_decay: float | None = None
+    ) -> None:
+        """
+        Restart both noise schedules and the warm-up from the next step, as at the start of a
+        relearning phase; weights, optimiser state and the replay buffer are left alone (empty the
+        buffer with ``model.replay_buffer.reset()``).
+
+        :param action_noise_decay: New per-episode decay of the action noise (``None`` keeps it).
+        :param neuronal_noise_decay: New per-episode decay of the neuronal noise (``None`` keeps it).
+        """
+        if action_noise_decay is not None:
+            self.action_noise_decay = action_noise_decay
+        if neuronal_noise_decay is not None:
+            self.neuronal_noise_decay = neuronal_noise_decay
+        self._check_arguments()
+        self._schedule_start_episode = self._episode_num
+        self._warmup_start_timestep = self.num_timesteps
+        self._apply_noise_schedules()
+
+    # ----- collection ------------------------------------------------------------------------------
+    def _sample_action(
+        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Act with the policy and the exploration noise (also during the warm-up, so that the stored
+        states are the network's). Keeps the new state and the behaviour log-density for
+        ``_store_transition``.
+        """
+        self._apply_noise_schedules()
+        episode_starts = np.asarray(self._last_episode_starts, dtype=bool)
+        with th.no_grad():
+            obs = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
+            starts = th.as_tensor(episode_starts, dtype=th.float32, device=self.device)
+            means, self._next_rollout_state = self.policy(obs, self._rollout_state, starts)
+        mean = means.cpu().numpy().astype(np.float64)
+        amplitude = self.action_noise_amplitude
+        noise = self._ou_noise(amplitude, episode_starts)
+        scaled_action = mean + noise
+        self._behaviour_log_prob = gaussian_log_prob(noise, amplitude + self.behaviour_std_eps)
+        return self.policy.unscale_action(scaled_action), scaled_action
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """
+        Store the step with its recurrent state, episode start and behaviour log-density, then move
+        the rollout state on (the env auto-resets, so ``dones`` mark the next episode starts).
+        """
+        # Store the unnormalised observation and reward, as SB3 does
+        if self._vec_normalize_env is not None:
+            new_obs_ = self._vec_normalize_env.get_original_obs()
+            reward_ = self._vec_normalize_env.get_original_reward()
+        else:
+            self._last_original_obs, new_obs_, reward_ = self._last_obs, new_obs, reward
+        # The VecEnv already reset finished envs: the true next observation is in the info
+        next_obs = deepcopy(new_obs_)
+        for i, done in enumerate(dones):
+            if done and infos[i].get("terminal_observation") is not None:
+                terminal_obs = infos[i]["terminal_observation"]
+                if self._vec_normalize_env is not None:
+                    terminal_obs = self._vec_normalize_env.unnormalize_obs(terminal_obs)
+                next_obs[i] = terminal_obs  # type: ignore[index]
+        assert isinstance(replay_buffer, SequenceReplayBuffer)
+        replay_buffer.add(
+            self._last_original_obs,  # type: ignore[arg-type]
+            next_obs,  # type: ignore[arg-type]
+            buffer_action,
+            reward_,
+            dones,
+            infos,
+            rnn_state=tuple(tensor.cpu().numpy() for tensor in self._next_rollout_state),
+            episode_start=self._last_episode_starts,
+            behaviour_log_prob=self._behaviour_log_prob,
+        )
+        self._last_obs = new_obs  # type: ignore[assignment]
+        if self._vec_normalize_env is not None:
+            self._last_original_obs = new_obs_
+        self._rollout_state = self._next_rollout_state
+        self._last_episode_starts = dones  # SB3 issue #2011: off-policy algorithms never set this
+
+    # ----- training --------------------------------------------------------------------------------
+    def train(self, gradient_steps: int, batch_size: int = 16) -> None:
+        self.policy.set_training_mode(True)
+        self._apply_noise_schedules()
+        self._update_learning_rate(self.policy.critic_optimizer)
+        update_learning_rate(self.policy.actor_optimizer, self.actor_lr_schedule(self._current_progress_remaining))
+        stats = []
+        for _ in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            stats.append(self._gradient_step(data))
+            self._n_updates += 1
+        mean_stats = th.stack(stats).mean(0).tolist()
+        n_levels = len(self.level_gammas)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/critic_loss", mean_stats[0])
+        self.logger.record("train/actor_loss", mean_stats[1])
+        self.logger.record("train/rho_mean", mean_stats[2])
+        self.logger.record("train/rho_clipped_fraction", mean_stats[3])
+        for level in range(n_levels):
+            self.logger.record(f"train/value_loss_level_{level + 1}", mean_stats[4 + level])
+        self.logger.record("train/action_noise", self.action_noise_amplitude)
+        self.logger.record("train/neuronal_noise", self.neuronal_noise_multiplier)
+
+    @th.no_grad()
+    def compute_targets(self, data: SequenceReplayBufferSamples) -> TrainingTargets:
+        """
+        Critic and actor targets of a batch of windows, from two extra passes with their own
+        neuronal noise as the original: over the window from its initial state, and over the
+        next-state window from the state after its first step, batched into one pass.
+
+        :param data: Windows from the replay buffer.
+        :return: The targets and the importance ratios.
+        """
+        n_seq = data.mask.shape[1]
+        n_levels = len(self.level_gammas)
+        behaviour_std = self.action_noise_amplitude + self.behaviour_std_eps
+        obs_both = th.cat([data.observations, data.next_observations], dim=1)  # (seq_len, 2 * n_seq, ...)
+        state_both = tuple(th.cat(pair, dim=0) for pair in zip(data.initial_states, data.next_initial_states))
+        values_both, means_both, _ = self.policy.forward_sequence(obs_both, state_both)
+        values, next_values = values_both[:, :, :n_seq], values_both[:, :, n_seq:]
+        means = means_both[:, :n_seq]
+        # Importance ratio of the current over the behaviour policy, truncated at rho_max
+        log_ratio = gaussian_log_prob(data.actions - means, behaviour_std) - data.behaviour_log_probs
+        rho = th.exp(th.clamp(log_ratio, max=math.log(self.rho_max)))
+        gammas = th.tensor(self.level_gammas, device=self.device).view(n_levels, 1, 1)
+        # One-step TD error per level, (n_levels, seq_len, n_seq); time-outs bootstrap (done = 0)
+        td_errors = data.rewards + gammas * (1.0 - data.dones) * next_values - values
+        value_targets = values + rho * td_errors
+        if self.single_value:
+            value_targets[1:] = values[1:]
+        # Actor target: a step of rho * delta_1 * grad log pi on the mean (spec 3.3)
+        advantage = (rho * td_errors[0]).unsqueeze(-1)
+        mean_targets = means + advantage * (data.actions - means) / (2 * behaviour_std**2)
+        return TrainingTargets(value_targets, mean_targets, rho, log_ratio >= math.log(self.rho_max))
+
+    def _gradient_step(self, data: SequenceReplayBufferSamples) -> th.Tensor:
+        """One update on a batch of windows; returns the logged statistics as one tensor."""
+        policy = self.policy
+        mask = data.mask
+        n_levels = len(self.level_gammas)
+        targets = self.compute_targets(data)
+
+        values, means, _ = policy.forward_sequence(data.observations, data.initial_states)
+        # Means over all entries, masked ones included, as the original's mean squared errors
+        value_errors = (targets.values - values) ** 2 * mask
+        critic_loss = self.critic_loss_scale * value_errors.sum() / value_errors.numel()
+        mean_errors = (targets.means - means) ** 2 * mask.unsqueeze(-1)
+        actor_loss = self.actor_loss_scale * mean_errors.sum() / (n_levels * mean_errors.numel())
+        if not bool(th.isfinite(critic_loss) & th.isfinite(actor_loss)):
+            raise RuntimeError(
+                f"ReMASTER stopped: non-finite loss (critic_loss={critic_loss.item()}, actor_loss="
+                f"{actor_loss.item()}) at update {self._n_updates}; the weights were not changed"
+            )
+
+        # Two optimisers over all parameters, each with the gradient of its own loss (spec 3.5)
+        params = [p for p in policy.parameters() if p.requires_grad]
+        critic_grads = th.autograd.grad(critic_loss, params, retain_graph=True, allow_unused=True)
+        actor_grads = th.autograd.grad(actor_loss, params, allow_unused=True)
+        for optimizer, grads in ((policy.critic_optimizer, critic_grads), (policy.actor_optimizer, actor_grads)):
+            for param, grad in zip(params, grads):
+                param.grad = grad
+            optimizer.step()
+        policy.zero_grad(set_to_none=True)
+
+        with th.no_grad():
+            n_live = mask.sum().clamp(min=1.0)
+            level_losses = value_errors.sum(dim=(1, 2)) / n_live
+            rho_mean = (targets.rho * mask).sum() / n_live
+            clipped = (targets.rho_clipped.float() * mask).sum() / n_live
+            return th.cat([th.stack([critic_loss.detach(), actor_loss.detach(), rho_mean, clipped]), level_losses])
+
+    # ----- learn -----------------------------------------------------------------------------------
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        if reset_num_timesteps:
+            self._schedule_start_episode = 0
+            self._warmup_start_timestep = 0
+        total_timesteps, callback = super()._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        assert self.env is not None
+        if self._rollout_state[0].shape[0] != self.env.num_envs:
+            self._rollout_state = self.policy.initial_state(self.env.num_envs)
+        if self._ou_noise.noise.shape[0] != self.env.num_envs:
+            self._ou_noise = AnnealedOUNoise(
+                self.env.num_envs, self._ou_noise.noise.shape[1], self.ou_theta, self.ou_clip, self._noise_rng
+            )
+        return total_timesteps, callback
+
+    def learn(  # type: ignore[override]
+        self: SelfReMASTER,
+        total_timesteps: int | None = None,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "ReMASTER",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+        max_episodes: int | None = None,
+    ) -> SelfReMASTER:
+        """
+        Train the model.
+
+        :param total_timesteps: Env steps to train for. With neither budget given, the paper's
+            phase 1: 12,000 episodes.
+        :param callback: Callback(s) called at every step with state of the algorithm.
+        :param log_interval: Log every ``log_interval`` episodes.
+        :param tb_log_name: The name of the run for TensorBoard logging.
+        :param reset_num_timesteps: Whether to reset the step and episode counters (and with them the
+            noise schedules and the warm-up).
+        :param progress_bar: Display a progress bar (of episodes under an episode budget).
+        :param max_episodes: Stop once this many episodes (summed over envs) have finished; may be
+            combined with ``total_timesteps`` (whichever comes first).
+        :return: the trained model
+        """
+        if total_timesteps is None and max_episodes is None:
+            max_episodes = PAPER_PHASE1_EPISODES
+        if max_episodes is not None and not (isinstance(max_episodes, (int, np.integer)) and max_episodes >= 1):
+            raise ValueError(f"max_episodes must be an integer >= 1, got {max_episodes!r}")
+        if total_timesteps is None:
+            total_timesteps = np.iinfo(np.int64).max // 2  # unbounded: the episode budget stops
+        if callback is None:
+            callbacks: list[BaseCallback] = []
+        elif isinstance(callback, list):
+            callbacks = list(callback)
+        else:
+            callbacks = [callback if isinstance(callback, BaseCallback) else ConvertCallback(callback)]
+        if max_episodes is not None and progress_bar:
+            callbacks.append(EpisodeProgressBar(max_episodes))
+            progress_bar = False
+
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callbacks, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
+        assert self.env is not None
+        episodes_at_start = self._episode_num
+
+        # An episode budget is checked after each rollout of `train_freq` steps, so the last rollout
+        # may begin the next episode; every collected step is stored.
+        while self.num_timesteps < total_timesteps and (
+            max_episodes is None or self._episode_num - episodes_at_start < max_episodes
+        ):
+            rollout = self.collect_rollouts(
+                self.env,
+                train_freq=self.train_freq,  # type: ignore[arg-type]
+                action_noise=None,
+                callback=callback,
+                learning_starts=self.learning_starts,
+                replay_buffer=self.replay_buffer,
+                log_interval=log_interval,
+            )
+            if not rollout.continue_training:
+                break
+            # The warm-up counts from the start of the current phase (restart_schedules)
+            if self.num_timesteps - self._warmup_start_timestep > self.learning_starts and self.gradient_steps > 0:
+                self.train(batch_size=self.batch_size, gradient_steps=self.gradient_steps)
+
+        callback.on_training_end()
+        return self
+
+    # ----- saving ----------------------------------------------------------------------------------
+    def _excluded_save_params(self) -> list[str]:
+        return [
+            *super()._excluded_save_params(),
+            "actor_lr_schedule",
+            "_rollout_state",
+            "_next_rollout_state",
+            "_ou_noise",
+            "_behaviour_log_prob",
+        ]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.critic_optimizer", "policy.actor_optimizer"], []
+
+
+def gaussian_log_prob(deviation: Any, std: float) -> Any:
+    """
+    Log-density of a diagonal Gaussian with equal std, summed over the last axis, without the
+    constant -log(sqrt(2 pi)) per dimension (it cancels in the importance ratio). Works on numpy
+    arrays and tensors.
+
+    :param deviation: action minus mean, (..., action_dim)
+    :param std: the std of every dimension
+    :return: (...,)
+    """
+    return (-0.5 * (deviation / std) ** 2).sum(-1) - deviation.shape[-1] * math.log(std)

@@ -1,0 +1,252 @@
+"""ReMASTER as an SB3 algorithm: running, predicting, saving, callbacks, vec envs, logging, errors."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+
+from sb3_remaster import ReMASTER, SequenceReplayBuffer
+
+SMALL = dict(learning_starts=64, buffer_size=4000, sequence_length=8, batch_size=4)
+CORES = {
+    "mtsrnn": dict(level_sizes=(12, 6)),
+    "lstm": dict(rnn_type="lstm", level_sizes=(10,)),
+}
+
+
+def small_model(rnn_type: str = "mtsrnn", env="SequentialTargets-v0", n_envs: int = 1, seed: int = 0, **kwargs):
+    if isinstance(env, str) and n_envs > 1:
+        env = make_vec_env(env, n_envs=n_envs, seed=seed)
+    params = {**SMALL, **kwargs}
+    policy_kwargs = {**CORES[rnn_type], **params.pop("policy_kwargs", {})}
+    return ReMASTER("MtsrnnPolicy", env, policy_kwargs=policy_kwargs, seed=seed, **params)
+
+
+@pytest.mark.parametrize("rnn_type", ["mtsrnn", "lstm"])
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_run(rnn_type, n_envs):
+    model = small_model(rnn_type, n_envs=n_envs)
+    model.learn(total_timesteps=300)
+    assert model.num_timesteps >= 300
+    assert model._n_updates > 0
+    assert model.replay_buffer.pos * n_envs == model.num_timesteps
+
+
+def test_default_construction_matches_paper():
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0")
+    assert model.level_gammas == pytest.approx((0.92, 0.98))
+    assert model.policy.core.level_sizes == (100, 50)
+    assert model.policy.core.timescales == (2.0, 8.0)
+    assert (model.batch_size, model.sequence_length, model.learning_starts) == (16, 25, 2560)
+    assert model.replay_buffer.buffer_size == 500_000
+    assert model.action_noise_amplitude == pytest.approx(0.85)
+    lstm = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", policy_kwargs=dict(rnn_type="lstm"))
+    assert lstm.level_gammas == pytest.approx((0.96,))
+    assert lstm.policy.core.level_sizes == (75,)
+    # LSTM heads start at zero: mean 0 and value 0 everywhere
+    values, means, _ = lstm.policy.forward_sequence(th.rand(3, 2, 12), lstm.policy.initial_state(2))
+    assert th.all(values == 0) and th.all(means == 0)
+
+
+def test_episode_budget_stops_exactly():
+    model = small_model()
+    model.learn(max_episodes=3)
+    assert model._episode_num == 3
+    model.learn(max_episodes=2, reset_num_timesteps=False)
+    assert model._episode_num == 5
+
+
+def test_any_box_env_and_vecnormalize():
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=2, seed=0))
+    model = small_model(env=env)
+    model.learn(total_timesteps=200)
+    actions, state = model.predict(env.reset(), deterministic=True)
+    assert actions.shape == (2, 1) and np.all(np.abs(actions) <= 2.0)
+
+
+def test_subproc_vec_env():
+    # Worker processes do not import sb3_remaster: the "module:" prefix makes gymnasium import it
+    env = make_vec_env("sb3_remaster:SequentialTargets-v0", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)
+    try:
+        small_model(env=env).learn(total_timesteps=150)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("rnn_type", ["mtsrnn", "lstm"])
+def test_predict_recurrent_api(rnn_type):
+    model = small_model(rnn_type)
+    model.learn(total_timesteps=200)  # the LSTM's heads start at zero
+    env = gym.make("SequentialTargets-v0")
+    obs, _ = env.reset(seed=1)
+    action, state = model.predict(obs, deterministic=True)
+    assert action.shape == (2,)
+    assert len(state) == len(model.policy.state_sizes)
+    assert all(s.shape == (1, size) for s, size in zip(state, model.policy.state_sizes))
+    # The state carries information: the same observation gives another action from another state
+    action2, _ = model.predict(obs, state=state, episode_start=np.array([False]), deterministic=True)
+    assert not np.allclose(action, action2)
+    # episode_start resets the state to zeros
+    action3, _ = model.predict(obs, state=state, episode_start=np.array([True]), deterministic=True)
+    np.testing.assert_allclose(action, action3, rtol=0, atol=1e-7)
+    # deterministic prediction has no noise; stochastic prediction does
+    stochastic = [model.predict(obs, deterministic=False)[0] for _ in range(3)]
+    assert not np.allclose(stochastic[0], stochastic[1])
+    mean_reward, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=2)
+    assert np.isfinite(mean_reward)
+
+
+@pytest.mark.parametrize("rnn_type", ["mtsrnn", "lstm"])
+def test_save_load(tmp_path, rnn_type):
+    model = small_model(rnn_type)
+    model.learn(total_timesteps=200)
+    obs = np.random.default_rng(0).random((5, 12)).astype(np.float32)
+    starts = np.array([True] * 5)
+    expected, expected_state = model.predict(obs, episode_start=starts, deterministic=True)
+    model.save(tmp_path / "model.zip")
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+
+    loaded = ReMASTER.load(tmp_path / "model.zip")  # without an env
+    actions, state = loaded.predict(obs, episode_start=starts, deterministic=True)
+    np.testing.assert_array_equal(actions, expected)
+    for a, b in zip(state, expected_state):
+        np.testing.assert_array_equal(a, b)
+    for key, value in model.policy.critic_optimizer.state_dict()["state"].items():
+        loaded_state = loaded.policy.critic_optimizer.state_dict()["state"][key]
+        th.testing.assert_close(loaded_state["square_avg"], value["square_avg"])
+
+    # Continue training after load, with the replay buffer back
+    loaded = ReMASTER.load(tmp_path / "model.zip", env=gym.make("SequentialTargets-v0"))
+    loaded.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert isinstance(loaded.replay_buffer, SequenceReplayBuffer)
+    assert loaded.replay_buffer.pos == model.replay_buffer.pos
+    np.testing.assert_array_equal(loaded.replay_buffer.rnn_states[0], model.replay_buffer.rnn_states[0])
+    n_updates = loaded._n_updates
+    loaded.learn(total_timesteps=50, reset_num_timesteps=False)
+    assert loaded._n_updates > n_updates
+    assert loaded.replay_buffer.pos == model.replay_buffer.pos + 50
+
+
+def test_callbacks(tmp_path):
+    model = small_model()
+    eval_env = make_vec_env("SequentialTargets-v0", n_envs=1, seed=1)
+    eval_callback = EvalCallback(eval_env, n_eval_episodes=2, eval_freq=100, log_path=str(tmp_path / "eval"))
+    checkpoint = CheckpointCallback(100, str(tmp_path / "ckpt"), save_replay_buffer=True)
+    model.learn(total_timesteps=220, callback=[eval_callback, checkpoint])
+    assert eval_callback.evaluations_timesteps  # evaluation ran mid-rollout without disturbing it
+    assert (tmp_path / "ckpt" / "rl_model_200_steps.zip").exists()
+    assert (tmp_path / "ckpt" / "rl_model_replay_buffer_200_steps.pkl").exists()
+    # The rollout state was not touched by the evaluation: the stored states continue the stream
+    assert model.replay_buffer.pos == 220
+
+
+def test_same_seed_same_run():
+    params = []
+    for _ in range(2):
+        model = small_model(seed=3)
+        model.learn(total_timesteps=250)
+        params.append(th.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone())
+    assert th.equal(params[0], params[1])
+    other = small_model(seed=4)
+    other.learn(total_timesteps=250)
+    assert not th.equal(params[0], th.nn.utils.parameters_to_vector(other.policy.parameters()))
+
+
+def test_state_is_zero_at_every_episode_start():
+    """With the noise off, the stored state of an episode's first step is the step from zeros."""
+    env = DummyVecEnv([lambda: gym.wrappers.TimeLimit(gym.make("SequentialTargets-v0").unwrapped, 20)] * 2)
+    model = small_model(env=env, policy_kwargs=dict(noise_std=0.0))
+    model.learn(total_timesteps=200)  # 100 steps per env: 5 time-outs each, auto-reset by the VecEnv
+    buffer = model.replay_buffer
+    rows, envs = np.nonzero(buffer.episode_starts[: buffer.pos])
+    assert len(rows) == 10
+    obs = th.as_tensor(buffer.observations[rows, envs])
+    _, expected_state = model.policy(obs, model.policy.initial_state(len(rows)), th.ones(len(rows)))
+    for stored, expected in zip(buffer.rnn_states, expected_state):
+        np.testing.assert_allclose(stored[rows, envs], expected.detach().numpy(), atol=1e-5)
+    # ... while every other step continues from the stored state of the step before it
+    rows, envs = np.nonzero(~buffer.episode_starts[1 : buffer.pos])
+    rows = rows + 1
+    previous = tuple(th.as_tensor(s[rows - 1, envs]) for s in buffer.rnn_states)
+    _, expected_state = model.policy(th.as_tensor(buffer.observations[rows, envs]), previous, th.zeros(len(rows)))
+    for stored, expected in zip(buffer.rnn_states, expected_state):
+        np.testing.assert_allclose(stored[rows, envs], expected.detach().numpy(), atol=1e-5)
+
+
+def test_importance_ratio_is_one_on_policy():
+    # No training and a constant exploration scale: behaviour and current policy agree exactly
+    model = small_model(learning_starts=10_000, action_noise_decay=0.0, policy_kwargs=dict(noise_std=0.0))
+    model.learn(total_timesteps=300)
+    targets = model.compute_targets(model.replay_buffer.sample(16))
+    th.testing.assert_close(targets.rho, th.ones_like(targets.rho), atol=1e-4, rtol=0)
+    # ... and differs once the policy has changed
+    model.learning_starts = 0
+    model.learn(total_timesteps=100, reset_num_timesteps=False)
+    targets = model.compute_targets(model.replay_buffer.sample(16))
+    assert not th.allclose(targets.rho, th.ones_like(targets.rho), atol=1e-4)
+
+
+def test_high_level_critic_shapes_low_level():
+    model = small_model()
+    model.learn(total_timesteps=100)
+    data = model.replay_buffer.sample(4)
+    values, _, _ = model.policy.forward_sequence(data.observations, data.initial_states)
+    model.policy.zero_grad()
+    values[1].pow(2).mul(data.mask).sum().backward()  # level-2 value loss only
+    core = model.policy.core
+    assert core.input_weight.grad.abs().sum() > 0  # through the bottom-up weights and BPTT
+    assert core.recurrent_weights[0].grad.abs().sum() > 0
+    assert model.policy.value_heads[0].weight.grad is None or model.policy.value_heads[0].weight.grad.abs().sum() == 0
+
+
+def test_restart_schedules_and_warmup():
+    model = small_model(learning_starts=100)
+    model.learn(max_episodes=2)
+    assert model.action_noise_amplitude < 0.85
+    n_updates = model._n_updates
+    model.replay_buffer.reset()
+    model.restart_schedules(action_noise_decay=1 / 750, neuronal_noise_decay=1 / 750)
+    assert model.action_noise_amplitude == pytest.approx(0.85)
+    assert model.neuronal_noise_multiplier == 1.0
+    model.learn(total_timesteps=100, reset_num_timesteps=False)  # the warm-up again: no update
+    assert model._n_updates == n_updates
+    assert model.replay_buffer.pos == 100
+
+
+def test_nan_loss_stops_before_weights_change():
+    model = small_model()
+    model.learn(total_timesteps=100)
+    before = th.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone()
+    model.replay_buffer.rewards[:] = np.nan
+    with pytest.raises(RuntimeError, match="non-finite loss"):
+        model.train(gradient_steps=1, batch_size=4)
+    assert th.equal(before, th.nn.utils.parameters_to_vector(model.policy.parameters()))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(policy_kwargs=dict(rnn_type="gru")), "rnn_type"),
+        (dict(policy_kwargs=dict(timescales=(0.5, 8))), "timescales"),
+        (dict(policy_kwargs=dict(level_sizes=(10, 5, 3))), "level_sizes"),
+        (dict(policy_kwargs=dict(noise_std=(0.2, 0.2, 0.1))), "noise_std"),
+        (dict(policy_kwargs=dict(rnn_type="lstm", noise_std=0.2)), "noise_std"),
+        (dict(sequence_length=0), "sequence_length"),
+        (dict(batch_size=0), "batch_size"),
+        (dict(buffer_size=10, sequence_length=25), "buffer_size"),
+        (dict(rho_max=0.5), "rho_max"),
+        (dict(gamma=(0.9,)), "gamma"),
+    ],
+)
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", **kwargs)
+
+
+def test_non_box_action_space_is_rejected():
+    with pytest.raises(ValueError, match="action space"):
+        ReMASTER("MtsrnnPolicy", "CartPole-v1")
