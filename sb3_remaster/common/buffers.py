@@ -58,7 +58,7 @@ class SequenceReplayBuffer(ReplayBuffer):
             raise ValueError(f"SequenceReplayBuffer needs a Box observation_space, got {observation_space}")
         if optimize_memory_usage:
             raise ValueError("optimize_memory_usage=True is not supported by SequenceReplayBuffer; use False")
-        if not (isinstance(sequence_length, (int, np.integer)) and sequence_length >= 1):
+        if not (isinstance(sequence_length, (int, np.integer)) and not isinstance(sequence_length, bool)) or sequence_length < 1:
             raise ValueError(f"sequence_length must be an integer >= 1, got {sequence_length!r}")
         if buffer_size // n_envs < sequence_length:
             raise ValueError(
@@ -117,7 +117,7 @@ class SequenceReplayBuffer(ReplayBuffer):
             paper's 16 sequences of 25 steps are ``batch_size=16``.
         :param env: VecNormalize to normalise the observations and rewards at sample time.
         """
-        if not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
+        if not (isinstance(batch_size, (int, np.integer)) and not isinstance(batch_size, bool)) or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         n_stored = self.buffer_size if self.full else self.pos
         oldest = self.pos if self.full else 0
@@ -133,7 +133,7 @@ class SequenceReplayBuffer(ReplayBuffer):
         seq_len = self.sequence_length
         ages, envs, lengths = [], [], []
         n_found = 0
-        for _ in range(10_000):
+        for _ in range(1_000):
             n_candidates = 4 * n_windows * seq_len
             age = np.random.randint(0, n_stored, size=n_candidates)
             env_index = np.random.randint(0, self.n_envs, size=n_candidates)
@@ -171,10 +171,12 @@ class SequenceReplayBuffer(ReplayBuffer):
         ages = start_ages[None, :] + offsets  # (seq_len, n_seq)
         inside = ages < n_stored  # positions not past the write head
         rows = (oldest + np.minimum(ages, n_stored - 1)) % self.buffer_size
-        episode_ends = self.dones[rows, env_indices] > 0  # dones include time-outs
-        # Mask past the episode's last step: a position is live if no episode end lies before it.
-        ended_before = np.zeros_like(episode_ends)
-        ended_before[1:] = np.cumsum(episode_ends[:-1], axis=0) > 0
+        # A position is live if no episode boundary lies before it: a done (time-outs included) on
+        # an earlier position, or an episode start after position 0 (an episode cut short without
+        # a done, e.g. by an env reset at the start of `learn`).
+        boundary = np.zeros(rows.shape, dtype=bool)
+        boundary[1:] = (self.dones[rows[:-1], env_indices] > 0) | self.episode_starts[rows[1:], env_indices]
+        ended_before = np.cumsum(boundary, axis=0) > 0
         mask = inside & ~ended_before & (offsets < lengths[None, :])
 
         start_rows = rows[0]

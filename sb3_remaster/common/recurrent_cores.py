@@ -12,7 +12,7 @@ and the algorithm never depend on which one is used:
 """
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch as th
 from torch import nn
@@ -132,6 +132,7 @@ class MTSRNN(RecurrentCore):
         state: RNNState,
         deterministic: bool = False,
         noise: Sequence[th.Tensor | None] | None = None,
+        clamp: Mapping[int, tuple[th.Tensor, th.Tensor]] | None = None,
     ) -> tuple[tuple[th.Tensor, ...], RNNState]:
         """
         :param x: Observations, (seq_len, batch, input_dim).
@@ -139,12 +140,18 @@ class MTSRNN(RecurrentCore):
         :param deterministic: Switch the neuronal noise off.
         :param noise: Optional standard-normal draws, one (seq_len, batch, size_l) tensor (or None) per
             level, to make a pass reproducible; drawn fresh when not given.
+        :param clamp: Levels (0 = lowest) held at a fixed ``(c, u)`` at every step instead of being
+            computed, each tensor (batch, size_l) or (size_l,): the paper's clamping analysis.
         :return: Every level's output c, each (seq_len, batch, size_l), and the final state.
         """
         seq_len, batch_size = x.shape[:2]
         n_levels = self.n_levels
         c = list(state[0::2])
         u = list(state[1::2])
+        clamp = {} if clamp is None else clamp
+        for level, (clamp_c, clamp_u) in clamp.items():
+            c[level] = clamp_c.expand(batch_size, -1)
+            u[level] = clamp_u.expand(batch_size, -1)
         weights = [self._level_weights(level) for level in range(n_levels)]
         leak = [1.0 / tau for tau in self.timescales]
         # Input projection of the whole window in one product: (seq_len, batch, size_1)
@@ -165,6 +172,9 @@ class MTSRNN(RecurrentCore):
         outputs: list[list[th.Tensor]] = [[] for _ in range(n_levels)]
         for t in range(seq_len):
             for level in range(n_levels):
+                if level in clamp:
+                    outputs[level].append(c[level])
+                    continue
                 inputs = c[max(level - 1, 0) : level + 2]  # [c_below (already this step), c_own, c_above]
                 recurrent_input = th.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0]
                 bias = input_drive[t] if level == 0 else self.biases[level]

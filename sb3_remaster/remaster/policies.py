@@ -140,6 +140,7 @@ class ReMASTERPolicy(BasePolicy):
         state: RNNState,
         deterministic: bool = False,
         noise: Sequence[th.Tensor | None] | None = None,
+        **core_kwargs: Any,
     ) -> tuple[th.Tensor, th.Tensor, RNNState]:
         """
         Run a window through the network.
@@ -148,12 +149,13 @@ class ReMASTERPolicy(BasePolicy):
         :param state: Initial state, each tensor (batch, size_i).
         :param deterministic: Switch the neuronal noise off.
         :param noise: Optional standard-normal neuronal noise per level (see ``MTSRNN.forward``).
+        :param core_kwargs: Passed to the core, e.g. ``clamp`` for the MTSRNN.
         :return: values (n_levels, seq_len, batch), action means (seq_len, batch, action_dim) in
             [-1, 1], and the final state.
         """
         seq_len, batch_size = observations.shape[:2]
         x = observations.reshape(seq_len, batch_size, -1).float()
-        level_outputs, final_state = self.core(x, state, deterministic=deterministic, noise=noise)
+        level_outputs, final_state = self.core(x, state, deterministic=deterministic, noise=noise, **core_kwargs)
         values = th.stack([head(output).squeeze(-1) for head, output in zip(self.value_heads, level_outputs)])
         means = th.tanh(self.action_head(level_outputs[0]))
         return values, means, final_state
