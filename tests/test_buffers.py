@@ -283,9 +283,8 @@ def test_initial_states_zero_at_episode_start_else_stored_state_of_previous_row(
     buffer, stream = filled
     samples = sample(buffer, 3000, seed=5)
     envs, ks, _ = decode(samples)
-    assert len(samples.initial_states) == len(STATE_SIZES) == len(samples.next_initial_states)
+    assert len(samples.initial_states) == len(STATE_SIZES)
     initial = [s.numpy() for s in samples.initial_states]
-    following = [s.numpy() for s in samples.next_initial_states]
     lo = oldest_k(buffer, stream)
     for i in range(ks.shape[1]):
         env, k0 = envs[0, i], ks[0, i]
@@ -296,10 +295,8 @@ def test_initial_states_zero_at_episode_start_else_stored_state_of_previous_row(
             expected = encoded_state(env, k0 - 1)
         for j in range(len(STATE_SIZES)):
             np.testing.assert_array_equal(initial[j][i], expected[j])
-            np.testing.assert_array_equal(following[j][i], encoded_state(env, k0)[j])
     for j, size in enumerate(STATE_SIZES):
         assert samples.initial_states[j].shape == (ks.shape[1], size)
-        assert samples.next_initial_states[j].shape == (ks.shape[1], size)
 
 
 # ----------------------------------------------------------------------------- 5. next obs, dones, rest
@@ -443,7 +440,6 @@ def test_batch_size_counts_sequences(n_envs):
     for name in ("dones", "rewards", "mask", "behaviour_log_probs"):
         assert getattr(samples, name).shape == (L, 7), name
     assert [s.shape for s in samples.initial_states] == [(7, 3), (7, 2)]
-    assert [s.shape for s in samples.next_initial_states] == [(7, 3), (7, 2)]
     assert samples.observations.device.type == "cpu"
     assert samples.observations.dtype == samples.mask.dtype == samples.initial_states[0].dtype
 

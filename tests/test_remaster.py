@@ -250,3 +250,39 @@ def test_bad_arguments(kwargs, match):
 def test_non_box_action_space_is_rejected():
     with pytest.raises(ValueError, match="action space"):
         ReMASTER("MtsrnnPolicy", "CartPole-v1")
+
+
+def test_policy_save_load(tmp_path):
+    model = small_model()
+    model.policy.save(tmp_path / "policy.pth")
+    policy = type(model.policy).load(tmp_path / "policy.pth")
+    obs = np.random.default_rng(0).random((3, 12)).astype(np.float32)
+    np.testing.assert_array_equal(
+        policy.predict(obs, deterministic=True)[0], model.policy.predict(obs, deterministic=True)[0]
+    )
+
+
+def test_rmsprop_tf_matches_sb3_tf_like():
+    from stable_baselines3.common.sb2_compat.rmsprop_tf_like import RMSpropTFLike
+
+    from sb3_remaster.common.optim import RMSpropTF
+
+    th.manual_seed(0)
+    fast, reference = th.nn.Linear(5, 3), th.nn.Linear(5, 3)
+    reference.load_state_dict(fast.state_dict())
+    optimizers = [RMSpropTF(fast.parameters(), lr=1e-2), RMSpropTFLike(reference.parameters(), lr=1e-2, eps=1e-10)]
+    for _ in range(20):
+        x = th.randn(8, 5)
+        for net, optimizer in zip((fast, reference), optimizers):
+            optimizer.zero_grad()
+            net(x).pow(2).sum().backward()
+            optimizer.step()
+    for a, b in zip(fast.parameters(), reference.parameters()):
+        th.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_episode_budget_drives_learning_rate_schedule():
+    model = small_model(learning_rate=lambda progress: 1e-3 * progress)
+    model.learn(max_episodes=4)
+    # progress is updated at each step before that step's finished episode is counted
+    assert model._current_progress_remaining == pytest.approx(1 - 3 / 4)

@@ -185,7 +185,6 @@ class SequenceReplayBuffer(ReplayBuffer):
         initial_states = tuple(
             np.where(starts_episode, 0.0, storage[previous_rows, env_indices]) for storage in self.rnn_states
         )
-        next_initial_states = tuple(storage[start_rows, env_indices] for storage in self.rnn_states)
 
         terminal = self.dones[rows, env_indices] * (1.0 - self.timeouts[rows, env_indices])
         data = (
@@ -201,5 +200,4 @@ class SequenceReplayBuffer(ReplayBuffer):
         return SequenceReplayBufferSamples(
             *tensors,
             initial_states=tuple(self.to_torch(state.astype(np.float32)) for state in initial_states),
-            next_initial_states=tuple(self.to_torch(state) for state in next_initial_states),
         )

@@ -218,6 +218,9 @@ class LSTMCore(RecurrentCore):
             self.lstm.bias_ih_l0.zero_()
             self.lstm.bias_hh_l0.zero_()
             self.lstm.bias_hh_l0[hidden_size : 2 * hidden_size] = 1.0
+        # TF's cell has one bias vector; PyTorch's second one stays at zero, so that RMSProp does not
+        # step the bias twice (26,628 trainable parameters, as the original)
+        self.lstm.bias_ih_l0.requires_grad_(False)
 
     def forward(
         self,

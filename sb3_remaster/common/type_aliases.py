@@ -24,7 +24,6 @@ class SequenceReplayBufferSamples(NamedTuple):
     mask: th.Tensor  # (seq_len, n_seq), 1 on positions that are trained on
     behaviour_log_probs: th.Tensor  # (seq_len, n_seq), log-density of the action under the behaviour policy
     initial_states: RNNState  # each (n_seq, size_i): state before the first step of the window
-    next_initial_states: RNNState  # each (n_seq, size_i): state after the first step (start of the s' window)
 
 
 class TrainingTargets(NamedTuple):

@@ -7,10 +7,10 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.sb2_compat.rmsprop_tf_like import RMSpropTFLike
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_remaster.common.optim import RMSpropTF
 from sb3_remaster.common.recurrent_cores import LSTMCore, MTSRNN, RecurrentCore
 from sb3_remaster.common.type_aliases import RNNState
 
@@ -39,9 +39,10 @@ class ReMASTERPolicy(BasePolicy):
     :param noise_std: Neuronal noise std inside tanh, one value or one per level, before annealing
         (default 0.2; 0 switches a level's noise off). The LSTM has none (default 0; anything else
         is an error).
-    :param optimizer_class: Optimiser of both losses. Default: SB3's ``RMSpropTFLike``, which matches
-        TF1's RMSProp (mean square starts at 1, epsilon inside the root).
+    :param optimizer_class: Optimiser of both losses. Default: ``RMSpropTF``, TF1's RMSProp (mean
+        square starts at 1) on PyTorch's multi-tensor kernels.
     :param optimizer_kwargs: Extra arguments of the optimiser. Default ``alpha=0.99, eps=1e-10``.
+    :param normalize_images: Unused (observations are vectors); kept for SB3's ``BasePolicy.load``.
     """
 
     core: RecurrentCore
@@ -55,8 +56,9 @@ class ReMASTERPolicy(BasePolicy):
         level_sizes: Sequence[int] | None = None,
         timescales: Sequence[float] | None = None,
         noise_std: float | Sequence[float] | None = None,
-        optimizer_class: type[th.optim.Optimizer] = RMSpropTFLike,
+        optimizer_class: type[th.optim.Optimizer] = RMSpropTF,
         optimizer_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
     ) -> None:
         if not isinstance(observation_space, spaces.Box):
             raise ValueError(f"ReMASTERPolicy needs a Box observation_space, got {observation_space}")
@@ -71,12 +73,14 @@ class ReMASTERPolicy(BasePolicy):
             action_space,
             optimizer_class=optimizer_class,
             optimizer_kwargs=optimizer_kwargs,
+            normalize_images=normalize_images,
             squash_output=True,  # the mean is tanh-bounded: predict() rescales it to the action bounds
         )
         self.rnn_type = rnn_type
         self.level_sizes = level_sizes
         self.timescales = timescales
         self.noise_std = noise_std
+        self.lr_schedule = lr_schedule
         #: Std of the Gaussian exploration in stochastic ``predict``; the algorithm keeps it on schedule.
         self.action_std = 0.0
         self._build(lr_schedule)
@@ -117,6 +121,7 @@ class ReMASTERPolicy(BasePolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(
+            lr_schedule=self.lr_schedule,
             rnn_type=self.rnn_type,
             level_sizes=self.level_sizes,
             timescales=self.timescales,

@@ -390,8 +390,11 @@ class ReMASTER(OffPolicyAlgorithm):
     def compute_targets(self, data: SequenceReplayBufferSamples) -> TrainingTargets:
         """
         Critic and actor targets of a batch of windows, from two extra passes with their own
-        neuronal noise as the original: over the window from its initial state, and over the
-        next-state window from the state after its first step, batched into one pass.
+        neuronal noise, as the original: pass A gives V(s_t) and the mean, pass B gives V(s_t+1).
+        Both start from the window's initial state and run L + 1 steps, batched into one pass: A over
+        the window's observations, B over its first observation and then the next observations.
+        (For windows at an episode start this is the original's pass B exactly; elsewhere the
+        original starts B one step later, from the stale stored state after the first step.)
 
         :param data: Windows from the replay buffer.
         :return: The targets and the importance ratios.
@@ -399,11 +402,13 @@ class ReMASTER(OffPolicyAlgorithm):
         n_seq = data.mask.shape[1]
         n_levels = len(self.level_gammas)
         behaviour_std = self.action_noise_amplitude + self.behaviour_std_eps
-        obs_both = th.cat([data.observations, data.next_observations], dim=1)  # (seq_len, 2 * n_seq, ...)
-        state_both = tuple(th.cat(pair, dim=0) for pair in zip(data.initial_states, data.next_initial_states))
-        values_both, means_both, _ = self.policy.forward_sequence(obs_both, state_both)
-        values, next_values = values_both[:, :, :n_seq], values_both[:, :, n_seq:]
-        means = means_both[:, :n_seq]
+        # (seq_len + 1, 2 * n_seq, ...): pass A in the first n_seq columns, pass B in the rest
+        inputs_a = th.cat([data.observations, data.next_observations[-1:]], dim=0)
+        inputs_b = th.cat([data.observations[:1], data.next_observations], dim=0)
+        state_both = tuple(th.cat([state, state], dim=0) for state in data.initial_states)
+        values_both, means_both, _ = self.policy.forward_sequence(th.cat([inputs_a, inputs_b], dim=1), state_both)
+        values, next_values = values_both[:, :-1, :n_seq], values_both[:, 1:, n_seq:]
+        means = means_both[:-1, :n_seq]
         # Importance ratio of the current over the behaviour policy, truncated at rho_max
         log_ratio = gaussian_log_prob(data.actions - means, behaviour_std) - data.behaviour_log_probs
         rho = th.exp(th.clamp(log_ratio, max=math.log(self.rho_max)))
@@ -525,6 +530,7 @@ class ReMASTER(OffPolicyAlgorithm):
         callback.on_training_start(locals(), globals())
         assert self.env is not None
         episodes_at_start = self._episode_num
+        self._episode_budget = None if max_episodes is None else (episodes_at_start, max_episodes)
 
         # An episode budget is checked after each rollout of `train_freq` steps, so the last rollout
         # may begin the next episode; every collected step is stored.
@@ -543,11 +549,23 @@ class ReMASTER(OffPolicyAlgorithm):
             if not rollout.continue_training:
                 break
             # The warm-up counts from the start of the current phase (restart_schedules)
-            if self.num_timesteps - self._warmup_start_timestep > self.learning_starts and self.gradient_steps > 0:
-                self.train(batch_size=self.batch_size, gradient_steps=self.gradient_steps)
+            if self.num_timesteps - self._warmup_start_timestep > self.learning_starts:
+                # gradient_steps=-1: as many gradient steps as env steps in the rollout (as SB3)
+                gradient_steps = self.gradient_steps if self.gradient_steps >= 0 else rollout.episode_timesteps
+                if gradient_steps > 0:
+                    self.train(batch_size=self.batch_size, gradient_steps=gradient_steps)
 
         callback.on_training_end()
         return self
+
+    def _update_current_progress_remaining(self, num_timesteps: int, total_timesteps: int) -> None:
+        # Under an episode budget, progress (for learning-rate schedules) counts episodes
+        budget = getattr(self, "_episode_budget", None)
+        if budget is None or total_timesteps < np.iinfo(np.int64).max // 4:
+            super()._update_current_progress_remaining(num_timesteps, total_timesteps)
+        else:
+            episodes_at_start, max_episodes = budget
+            self._current_progress_remaining = 1.0 - (self._episode_num - episodes_at_start) / max_episodes
 
     # ----- saving ----------------------------------------------------------------------------------
     def _excluded_save_params(self) -> list[str]:
