@@ -1,24 +1,26 @@
-"""RMSProp as TensorFlow 1 runs it, on PyTorch's fast (foreach) implementation."""
+"""RMSProp as TensorFlow 1 runs it, with a lean multi-tensor step."""
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import torch as th
 
 
-class RMSpropTF(th.optim.RMSprop):
+class RMSpropTF(th.optim.Optimizer):
     """
-    ``torch.optim.RMSprop`` whose mean-square statistics start at ``initial_square_avg`` (1, as TF1's
-    ``RMSPropOptimizer``) instead of 0, which damps the first few hundred steps. TF adds epsilon
-    inside the square root and PyTorch outside it; with the statistics starting at 1 and
-    ``eps=1e-10`` the difference is below float precision (spec 3.5). SB3's ``RMSpropTFLike`` matches
-    TF exactly but steps one parameter at a time; this one uses PyTorch's multi-tensor kernels.
+    RMSProp with TF1's conventions (spec 3.5): the mean square starts at ``initial_square_avg`` = 1
+    (not 0, which damps the first few hundred steps) and epsilon is added inside the square root::
+
+        ms <- alpha * ms + (1 - alpha) * g^2;   param <- param - lr * g / sqrt(ms + eps)
+
+    SB3's ``RMSpropTFLike`` computes the same but steps one tensor at a time; a ReMASTER update
+    steps two optimisers over ~14 small tensors, so this one does each line above as one
+    multi-tensor (``torch._foreach_*``) call.
 
     :param params: Parameters to optimise.
     :param lr: Learning rate.
     :param alpha: Decay of the mean square (TF's ``decay``).
-    :param eps: Added to the root of the mean square.
+    :param eps: Added to the mean square inside the root.
     :param initial_square_avg: Initial value of the mean square.
-    :param kwargs: Other arguments of ``torch.optim.RMSprop`` (momentum and centered are not supported).
     """
 
     def __init__(
@@ -28,13 +30,35 @@ class RMSpropTF(th.optim.RMSprop):
         alpha: float = 0.99,
         eps: float = 1e-10,
         initial_square_avg: float = 1.0,
-        **kwargs,
     ) -> None:
-        if kwargs.get("momentum", 0) or kwargs.get("centered", False):
-            raise ValueError("RMSpropTF supports neither momentum nor centered; use torch.optim.RMSprop")
-        super().__init__(params, lr=lr, alpha=alpha, eps=eps, **kwargs)
-        # torch creates its state lazily only when it is empty, so pre-filled state is used as is
+        if not lr >= 0.0:
+            raise ValueError(f"lr must be >= 0, got {lr}")
+        if not 0.0 <= alpha < 1.0:
+            raise ValueError(f"alpha must be in [0, 1), got {alpha}")
+        if not eps >= 0.0:
+            raise ValueError(f"eps must be >= 0, got {eps}")
+        super().__init__(params, dict(lr=lr, alpha=alpha, eps=eps, initial_square_avg=initial_square_avg))
+
+    @th.no_grad()
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+        loss = None
+        if closure is not None:
+            with th.enable_grad():
+                loss = closure()
         for group in self.param_groups:
-            for param in group["params"]:
-                self.state[param]["step"] = th.zeros((), dtype=th.float32)
-                self.state[param]["square_avg"] = th.full_like(param, initial_square_avg)
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            grads = [p.grad for p in params]
+            square_avgs = []
+            for param in params:
+                state = self.state[param]
+                if not state:
+                    state["square_avg"] = th.full_like(param, group["initial_square_avg"])
+                square_avgs.append(state["square_avg"])
+            th._foreach_mul_(square_avgs, group["alpha"])
+            th._foreach_addcmul_(square_avgs, grads, grads, value=1.0 - group["alpha"])
+            roots = th._foreach_add(square_avgs, group["eps"])
+            th._foreach_sqrt_(roots)
+            th._foreach_addcdiv_(params, grads, roots, value=-group["lr"])
+        return loss

@@ -36,6 +36,10 @@ class RecurrentCore(nn.Module):
     def initial_state(self, batch_size: int, device: th.device | str = "cpu") -> RNNState:
         return tuple(th.zeros(batch_size, size, device=device) for size in self.state_sizes)
 
+    def draw_noise(self, seq_len: int, batch_size: int, device: th.device | str = "cpu") -> list[th.Tensor | None]:
+        """Standard-normal neuronal noise for a pass, per level (None where the level has none)."""
+        return [None] * self.n_levels
+
     def forward(
         self,
         x: th.Tensor,
@@ -111,20 +115,22 @@ class MTSRNN(RecurrentCore):
         )
         self.biases = nn.ParameterList(nn.Parameter(th.zeros(size)) for size in level_sizes)
 
+        # Plain lists of the same Parameter objects: indexing ParameterLists costs more than a
+        # step's arithmetic when acting (optimisers, load_state_dict and .to() update in place).
+        self._parameter_lists = tuple(
+            list(group) for group in (self.recurrent_weights, self.bottom_up_weights, self.top_down_weights, self.biases)
+        )
+
         # Initialisation of the original code (spec 2.1): truncated normal inputs, small uniform rest.
         nn.init.trunc_normal_(self.input_weight, std=input_weight_std, a=-2 * input_weight_std, b=2 * input_weight_std)
         for weight in (*self.recurrent_weights, *self.bottom_up_weights, *self.top_down_weights):
             nn.init.uniform_(weight, -weight_init_range, weight_init_range)
 
-    def _level_weights(self, level: int) -> th.Tensor:
-        """Weights of level ``level`` stacked in the order of its inputs [c_below(t), c_own(t-1), c_above(t-1)]."""
-        parts = []
-        if level > 0:
-            parts.append(self.bottom_up_weights[level - 1])
-        parts.append(self.recurrent_weights[level])
-        if level < self.n_levels - 1:
-            parts.append(self.top_down_weights[level])
-        return th.cat(parts, dim=0)
+    def draw_noise(self, seq_len: int, batch_size: int, device: th.device | str = "cpu") -> list[th.Tensor | None]:
+        return [
+            th.randn(seq_len, batch_size, size, device=device) if std * self.noise_multiplier > 0 else None
+            for size, std in zip(self.level_sizes, self.noise_std)
+        ]
 
     def forward(
         self,
@@ -152,39 +158,112 @@ class MTSRNN(RecurrentCore):
         for level, (clamp_c, clamp_u) in clamp.items():
             c[level] = clamp_c.expand(batch_size, -1)
             u[level] = clamp_u.expand(batch_size, -1)
-        weights = [self._level_weights(level) for level in range(n_levels)]
         leak = [1.0 / tau for tau in self.timescales]
         # Input projection of the whole window in one product: (seq_len, batch, size_1)
         input_drive = th.addmm(self.biases[0], x.reshape(seq_len * batch_size, -1), self.input_weight)
         input_drive = input_drive.view(seq_len, batch_size, -1)
-
+        if noise is None and not deterministic:
+            noise = self.draw_noise(seq_len, batch_size, x.device)
         scaled_noise: list[th.Tensor | None] = []
         for level in range(n_levels):
             std = 0.0 if deterministic else self.noise_std[level] * self.noise_multiplier
-            if std == 0.0:
-                scaled_noise.append(None)
-            else:
-                draw = None if noise is None else noise[level]
-                if draw is None:
-                    draw = th.randn(seq_len, batch_size, self.level_sizes[level], device=x.device)
-                scaled_noise.append(draw * std)
+            draw = None if noise is None else noise[level]
+            scaled_noise.append(None if std == 0.0 or draw is None else draw * std)
 
+        recurrent, bottom_up, top_down, biases = self._parameter_lists
         outputs: list[list[th.Tensor]] = [[] for _ in range(n_levels)]
         for t in range(seq_len):
             for level in range(n_levels):
                 if level in clamp:
                     outputs[level].append(c[level])
                     continue
-                inputs = c[max(level - 1, 0) : level + 2]  # [c_below (already this step), c_own, c_above]
-                recurrent_input = th.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0]
-                bias = input_drive[t] if level == 0 else self.biases[level]
-                drive = th.addmm(bias, recurrent_input, weights[level])
+                bias = input_drive[t] if level == 0 else biases[level]
+                drive = th.addmm(bias, c[level], recurrent[level])
+                if level > 0:  # bottom-up: the level below, already at this step
+                    drive = th.addmm(drive, c[level - 1], bottom_up[level - 1])
+                if level < n_levels - 1:  # top-down: the level above, still at the previous step
+                    drive = th.addmm(drive, c[level + 1], top_down[level])
                 u[level] = th.lerp(u[level], drive, leak[level])
                 level_noise = scaled_noise[level]
                 c[level] = th.tanh(u[level] if level_noise is None else u[level] + level_noise[t])
                 outputs[level].append(c[level])
         new_state = tuple(tensor for level in range(n_levels) for tensor in (c[level], u[level]))
         return tuple(th.stack(level_outputs) for level_outputs in outputs), new_state
+
+
+    @th.no_grad()
+    def sequence_gradients(
+        self, x: th.Tensor, state: RNNState, outputs: Sequence[th.Tensor], output_grads: Sequence[th.Tensor]
+    ) -> dict[str, th.Tensor]:
+        """
+        Backpropagation through time by hand, for several losses at once: the parameter gradients
+        of K losses given each loss's gradient with respect to every level's outputs. One reverse
+        sweep serves all K losses (their adjoints are stacked along the batch), and the weight
+        gradients are summed over the window in one product per weight; this is much cheaper than
+        K autograd backward passes through ~10 small ops per step. ``forward`` stays the reference:
+        ``tests/test_fast_update.py`` checks both give the same gradients.
+
+        :param x: The observations of the forward pass, (seq_len, batch, input_dim).
+        :param state: Its initial state.
+        :param outputs: Its outputs c per level, each (seq_len, batch, size_l), with the same noise.
+        :param output_grads: Per level, dLoss_k/dc_l for each loss k: (K, seq_len, batch, size_l).
+        :return: Parameter name -> gradients of the K losses, (K, *param.shape).
+        """
+        seq_len, batch_size = x.shape[:2]
+        n_losses = output_grads[0].shape[0]
+        n_levels = self.n_levels
+        leak = [1.0 / tau for tau in self.timescales]
+        sizes = self.level_sizes
+        # Everything below is (seq_len, K * batch, size): the K losses side by side in the batch
+        stacked = n_losses * batch_size
+        tanh_slopes = [(1.0 - output**2).repeat(1, n_losses, 1) for output in outputs]
+        grads_in = [g.transpose(0, 1).reshape(seq_len, stacked, g.shape[-1]) for g in output_grads]
+        # Where the gradient of the drive of level l goes, scaled by the leak 1/tau_l
+        to_own = [(leak[l] * self.recurrent_weights[l]).t() for l in range(n_levels)]
+        to_below = [None] + [(leak[l] * self.bottom_up_weights[l - 1]).t() for l in range(1, n_levels)]
+        to_above = [(leak[l] * self.top_down_weights[l]).t() for l in range(n_levels - 1)] + [None]
+
+        pending = [grads_in[l][seq_len - 1] for l in range(n_levels)]  # dL/dc_l(t) gathered so far
+        grad_u: list[th.Tensor | None] = [None] * n_levels
+        grad_u_steps: list[list[th.Tensor]] = [[] for _ in range(n_levels)]
+        for t in range(seq_len - 1, -1, -1):
+            earlier = [grads_in[l][t - 1] for l in range(n_levels)] if t > 0 else None
+            for l in range(n_levels - 1, -1, -1):  # the reverse of the forward order within a step
+                grad_z = pending[l] * tanh_slopes[l][t]
+                previous = grad_u[l]
+                # u(t+1) = (1 - 1/tau) u(t) + drive / tau
+                grad_u[l] = grad_z if previous is None else th.add(grad_z, previous, alpha=1.0 - leak[l])
+                grad_u_steps[l].append(grad_u[l])
+                if l > 0:  # bottom-up input c_{l-1}(t), same step: still to be processed
+                    pending[l - 1] = th.addmm(pending[l - 1], grad_u[l], to_below[l])
+                if earlier is not None:
+                    earlier[l] = th.addmm(earlier[l], grad_u[l], to_own[l])
+                    if l < n_levels - 1:  # top-down input c_{l+1}(t-1)
+                        earlier[l + 1] = th.addmm(earlier[l + 1], grad_u[l], to_above[l])
+            if earlier is not None:
+                pending = earlier
+
+        # Weight gradients: each one product over all steps, (size_in, T * B) @ (K, T * B, size_out)
+        def flat(tensor: th.Tensor) -> th.Tensor:
+            return tensor.reshape(seq_len * batch_size, tensor.shape[-1])
+
+        previous_outputs = [
+            flat(th.cat([state[2 * l].unsqueeze(0), outputs[l][:-1]], dim=0)) for l in range(n_levels)
+        ]
+        grads: dict[str, th.Tensor] = {}
+        for l in range(n_levels):
+            # (seq_len, K * batch, size) in reverse time -> (K, seq_len * batch, size) in time order
+            steps = th.stack(grad_u_steps[l][::-1]).view(seq_len, n_losses, batch_size, sizes[l])
+            grad_drive = steps.transpose(0, 1).reshape(n_losses, seq_len * batch_size, sizes[l]) * leak[l]
+            grads[f"recurrent_weights.{l}"] = th.matmul(previous_outputs[l].t(), grad_drive)
+            grads[f"biases.{l}"] = grad_drive.sum(dim=1)
+            if l > 0:
+                grads[f"bottom_up_weights.{l - 1}"] = th.matmul(flat(outputs[l - 1]).t(), grad_drive)
+            if l < n_levels - 1:
+                grads[f"top_down_weights.{l}"] = th.matmul(previous_outputs[l + 1].t(), grad_drive)
+            if l == 0:
+                grads["input_weight"] = th.matmul(flat(x).t(), grad_drive)
+        return grads
 
 
 class LSTMCore(RecurrentCore):

@@ -1,6 +1,6 @@
 """The ReMASTER policy: a recurrent core, a value head per level and a Gaussian policy head."""
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -42,6 +42,8 @@ class ReMASTERPolicy(BasePolicy):
     :param optimizer_class: Optimiser of both losses. Default: ``RMSpropTF``, TF1's RMSProp (mean
         square starts at 1) on PyTorch's multi-tensor kernels.
     :param optimizer_kwargs: Extra arguments of the optimiser. Default ``alpha=0.99, eps=1e-10``.
+    :param fast_backward: Differentiate the MTSRNN's recurrence by hand in updates (same gradients
+        as autograd, several times faster); False uses autograd, the reference.
     :param normalize_images: Unused (observations are vectors); kept for SB3's ``BasePolicy.load``.
     """
 
@@ -58,6 +60,7 @@ class ReMASTERPolicy(BasePolicy):
         noise_std: float | Sequence[float] | None = None,
         optimizer_class: type[th.optim.Optimizer] = RMSpropTF,
         optimizer_kwargs: dict[str, Any] | None = None,
+        fast_backward: bool = True,
         normalize_images: bool = True,
     ) -> None:
         if not isinstance(observation_space, spaces.Box):
@@ -81,6 +84,7 @@ class ReMASTERPolicy(BasePolicy):
         self.timescales = timescales
         self.noise_std = noise_std
         self.lr_schedule = lr_schedule
+        self.fast_backward = fast_backward
         #: Std of the Gaussian exploration in stochastic ``predict``; the algorithm keeps it on schedule.
         self.action_std = 0.0
         self._build(lr_schedule)
@@ -126,6 +130,7 @@ class ReMASTERPolicy(BasePolicy):
             level_sizes=self.level_sizes,
             timescales=self.timescales,
             noise_std=self.noise_std,
+            fast_backward=self.fast_backward,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
         )
@@ -158,12 +163,103 @@ class ReMASTERPolicy(BasePolicy):
         :return: values (n_levels, seq_len, batch), action means (seq_len, batch, action_dim) in
             [-1, 1], and the final state.
         """
-        seq_len, batch_size = observations.shape[:2]
-        x = observations.reshape(seq_len, batch_size, -1).float()
-        level_outputs, final_state = self.core(x, state, deterministic=deterministic, noise=noise, **core_kwargs)
-        values = th.stack([head(output).squeeze(-1) for head, output in zip(self.value_heads, level_outputs)])
-        means = th.tanh(self.action_head(level_outputs[0]))
+        level_outputs, final_state = self.core(
+            self._flatten(observations), state, deterministic=deterministic, noise=noise, **core_kwargs
+        )
+        values, means = self._heads(level_outputs)
         return values, means, final_state
+
+    @staticmethod
+    def _flatten(observations: th.Tensor) -> th.Tensor:
+        seq_len, batch_size = observations.shape[:2]
+        return observations.reshape(seq_len, batch_size, -1).float()
+
+    def _heads(self, level_outputs: Sequence[th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
+        """Values (n_levels, seq_len, batch) and action means (seq_len, batch, action_dim)."""
+        values = th.stack([head(output).squeeze(-1) for head, output in zip(self.value_heads, level_outputs)])
+        return values, th.tanh(self.action_head(level_outputs[0]))
+
+    def loss_gradients(
+        self,
+        observations: th.Tensor,
+        state: RNNState,
+        losses_fn: Callable[[th.Tensor, th.Tensor], Sequence[th.Tensor]],
+        noise: Sequence[th.Tensor | None] | None = None,
+        fast: bool = True,
+    ) -> tuple[list[th.Tensor], list[list[th.Tensor | None]]]:
+        """
+        Run one training pass over a window and return the gradient of each of several losses
+        separately, with respect to every trainable parameter (ReMASTER's two optimisers each
+        need their own loss's gradient, both from the same pass).
+
+        For the MTSRNN the recurrence is differentiated by hand (``MTSRNN.sequence_gradients``),
+        with autograd only for the heads and the losses; ``fast=False`` uses autograd throughout
+        (the reference; the LSTM always does).
+
+        :param observations: (seq_len, batch, *obs_shape)
+        :param state: Initial state of the window.
+        :param losses_fn: Maps (values, means) of ``forward_sequence`` to the K losses.
+        :param noise: Optional standard-normal neuronal noise per level (see ``MTSRNN.forward``).
+        :param fast: Use the hand-written backward where the core has one.
+        :return: The K losses (detached) and, per loss, the gradients in the order of
+            ``trainable_parameters()`` (None where a parameter does not affect that loss).
+        """
+        params = self.trainable_parameters()
+        if not (fast and isinstance(self.core, MTSRNN)):
+            values, means, _ = self.forward_sequence(observations, state, noise=noise)
+            losses = list(losses_fn(values, means))
+            grads = [
+                list(th.autograd.grad(loss, params, retain_graph=k < len(losses) - 1, allow_unused=True))
+                for k, loss in enumerate(losses)
+            ]
+            return [loss.detach() for loss in losses], grads
+
+        x = self._flatten(observations)
+        with th.no_grad():
+            level_outputs, _ = self.core(x, state, noise=noise)
+        return self.gradients_from_outputs(x, state, level_outputs, losses_fn)
+
+    @property
+    def has_fast_backward(self) -> bool:
+        """Whether updates differentiate the recurrence by hand (``gradients_from_outputs``)."""
+        return self.fast_backward and isinstance(self.core, MTSRNN)
+
+    def gradients_from_outputs(
+        self,
+        x: th.Tensor,
+        state: RNNState,
+        level_outputs: Sequence[th.Tensor],
+        losses_fn: Callable[[th.Tensor, th.Tensor], Sequence[th.Tensor]],
+    ) -> tuple[list[th.Tensor], list[list[th.Tensor | None]]]:
+        """
+        The second half of the fast ``loss_gradients``: from the outputs of a (no-grad) MTSRNN pass
+        over the flattened observations ``x``, the gradients of each loss: autograd through the heads
+        and the losses, then ``MTSRNN.sequence_gradients`` through the recurrence.
+        """
+        assert isinstance(self.core, MTSRNN)
+        params = self.trainable_parameters()
+        outputs = [output.detach().requires_grad_() for output in level_outputs]
+        values, means = self._heads(outputs)
+        losses = list(losses_fn(values, means))
+        core_params = {id(p): name for name, p in self.core.named_parameters()}
+        head_params = [p for p in params if id(p) not in core_params]
+        head_grads, output_grads = [], []
+        for k, loss in enumerate(losses):
+            grads = th.autograd.grad(loss, head_params + outputs, retain_graph=k < len(losses) - 1, allow_unused=True)
+            head_grads.append(grads[: len(head_params)])
+            output_grads.append([th.zeros_like(o) if g is None else g for o, g in zip(outputs, grads[len(head_params) :])])
+        # per level: (K, seq_len, batch, size_l)
+        stacked = [th.stack([per_loss[level] for per_loss in output_grads]) for level in range(len(outputs))]
+        core_grads = self.core.sequence_gradients(x, state, level_outputs, stacked)
+        result: list[list[th.Tensor | None]] = []
+        for k in range(len(losses)):
+            by_head = iter(head_grads[k])
+            result.append([core_grads[core_params[id(p)]][k] if id(p) in core_params else next(by_head) for p in params])
+        return [loss.detach() for loss in losses], result
+
+    def trainable_parameters(self) -> list[th.nn.Parameter]:
+        """The parameters both optimisers step (those with ``requires_grad``)."""
+        return [p for p in self.parameters() if p.requires_grad]
 
     def forward(
         self, observation: th.Tensor, state: RNNState, episode_starts: th.Tensor, deterministic: bool = False
@@ -181,6 +277,27 @@ class ReMASTERPolicy(BasePolicy):
         state = tuple(tensor * keep for tensor in state)
         _, means, new_state = self.forward_sequence(observation.unsqueeze(0), state, deterministic=deterministic)
         return means[0], new_state
+
+    def act(
+        self, observation: np.ndarray, state: RNNState, episode_starts: np.ndarray
+    ) -> tuple[np.ndarray, RNNState]:
+        """
+        The lean acting step of training: ``forward`` for numpy observations of a batch of envs,
+        without the value heads and with the state reset only where an episode starts.
+
+        :param observation: (n_envs, *obs_shape)
+        :param state: State before this step, each tensor (n_envs, size_i).
+        :param episode_starts: (n_envs,) True where ``observation`` is the first of an episode.
+        :return: Action means (n_envs, action_dim) in [-1, 1] (float64) and the new state.
+        """
+        with th.inference_mode():
+            x = th.as_tensor(observation, device=self.device).reshape(1, observation.shape[0], -1).float()
+            if episode_starts.any():
+                keep = th.as_tensor(~episode_starts, dtype=th.float32, device=self.device).unsqueeze(-1)
+                state = tuple(tensor * keep for tensor in state)
+            level_outputs, new_state = self.core(x, state)
+            means = th.tanh(self.action_head(level_outputs[0][0]))
+        return means.cpu().numpy().astype(np.float64), new_state
 
     def _predict(  # type: ignore[override]
         self, observation: th.Tensor, state: RNNState, episode_starts: th.Tensor, deterministic: bool = False

@@ -14,7 +14,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import FloatSchedule, obs_as_tensor, update_learning_rate
+from stable_baselines3.common.utils import FloatSchedule, update_learning_rate
 
 from sb3_remaster.common.buffers import SequenceReplayBuffer
 from sb3_remaster.common.noise import AnnealedOUNoise
@@ -307,11 +307,9 @@ class ReMASTER(OffPolicyAlgorithm):
         """
         self._apply_noise_schedules()
         episode_starts = np.asarray(self._last_episode_starts, dtype=bool)
-        with th.no_grad():
-            obs = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
-            starts = th.as_tensor(episode_starts, dtype=th.float32, device=self.device)
-            means, self._next_rollout_state = self.policy(obs, self._rollout_state, starts)
-        mean = means.cpu().numpy().astype(np.float64)
+        mean, self._next_rollout_state = self.policy.act(
+            self._last_obs, self._rollout_state, episode_starts  # type: ignore[arg-type]
+        )
         amplitude = self.action_noise_amplitude
         noise = self._ou_noise(amplitude, episode_starts)
         scaled_action = mean + noise
@@ -386,29 +384,46 @@ class ReMASTER(OffPolicyAlgorithm):
         self.logger.record("train/action_noise", self.action_noise_amplitude)
         self.logger.record("train/neuronal_noise", self.neuronal_noise_multiplier)
 
-    @th.no_grad()
-    def compute_targets(self, data: SequenceReplayBufferSamples) -> TrainingTargets:
+    def compute_targets(
+        self, data: SequenceReplayBufferSamples, noise: Sequence[th.Tensor | None] | None = None
+    ) -> TrainingTargets:
         """
         Critic and actor targets of a batch of windows, from two extra passes with their own
         neuronal noise, as the original: pass A gives V(s_t) and the mean, pass B gives V(s_t+1).
-        Both start from the window's initial state and run L + 1 steps, batched into one pass: A over
-        the window's observations, B over its first observation and then the next observations.
-        (For windows at an episode start this is the original's pass B exactly; elsewhere the
-        original starts B one step later, from the stale stored state after the first step.)
 
         :param data: Windows from the replay buffer.
+        :param noise: Optional standard-normal neuronal noise per level, (seq_len + 1, 2 * n_seq, size).
         :return: The targets and the importance ratios.
         """
+        return self._replay_passes(data, noise, with_training_pass=False)[0]
+
+    @th.no_grad()
+    def _replay_passes(
+        self, data: SequenceReplayBufferSamples, noise: Sequence[th.Tensor | None] | None, with_training_pass: bool
+    ) -> tuple[TrainingTargets, tuple[th.Tensor, ...] | None]:
+        """
+        One no-grad pass of the core over the windows, L + 1 steps from each window's initial state,
+        in column blocks of n_seq: pass A over the window's observations, pass B over its first
+        observation and then the next observations (for windows at an episode start exactly the
+        original's pass B; elsewhere the original starts B one step later, from the stale stored
+        state after the first step), and optionally the training pass over the window (its outputs
+        then feed the hand-written backward). Each block has its own noise.
+
+        :return: The targets, and the training pass's level outputs (seq_len, n_seq, size) or None.
+        """
+        policy = self.policy
         n_seq = data.mask.shape[1]
         n_levels = len(self.level_gammas)
         behaviour_std = self.action_noise_amplitude + self.behaviour_std_eps
-        # (seq_len + 1, 2 * n_seq, ...): pass A in the first n_seq columns, pass B in the rest
         inputs_a = th.cat([data.observations, data.next_observations[-1:]], dim=0)
         inputs_b = th.cat([data.observations[:1], data.next_observations], dim=0)
-        state_both = tuple(th.cat([state, state], dim=0) for state in data.initial_states)
-        values_both, means_both, _ = self.policy.forward_sequence(th.cat([inputs_a, inputs_b], dim=1), state_both)
-        values, next_values = values_both[:, :-1, :n_seq], values_both[:, 1:, n_seq:]
-        means = means_both[:-1, :n_seq]
+        blocks = [inputs_a, inputs_b, inputs_a] if with_training_pass else [inputs_a, inputs_b]
+        x = policy._flatten(th.cat(blocks, dim=1))  # (seq_len + 1, n_blocks * n_seq, obs_dim)
+        state = tuple(th.cat([s] * len(blocks), dim=0) for s in data.initial_states)
+        level_outputs, _ = policy.core(x, state, noise=noise)
+        values_all, means_all = policy._heads([output[:, : 2 * n_seq] for output in level_outputs])
+        values, next_values = values_all[:, :-1, :n_seq], values_all[:, 1:, n_seq:]
+        means = means_all[:-1, :n_seq]
         # Importance ratio of the current over the behaviour policy, truncated at rho_max
         log_ratio = gaussian_log_prob(data.actions - means, behaviour_std) - data.behaviour_log_probs
         rho = th.exp(th.clamp(log_ratio, max=math.log(self.rho_max)))
@@ -421,31 +436,53 @@ class ReMASTER(OffPolicyAlgorithm):
         # Actor target: a step of rho * delta_1 * grad log pi on the mean (spec 3.3)
         advantage = (rho * td_errors[0]).unsqueeze(-1)
         mean_targets = means + advantage * (data.actions - means) / (2 * behaviour_std**2)
-        return TrainingTargets(value_targets, mean_targets, rho, log_ratio >= math.log(self.rho_max))
+        targets = TrainingTargets(value_targets, mean_targets, rho, log_ratio >= math.log(self.rho_max))
+        if not with_training_pass:
+            return targets, None
+        return targets, tuple(output[:-1, 2 * n_seq :] for output in level_outputs)
+
 
     def _gradient_step(self, data: SequenceReplayBufferSamples) -> th.Tensor:
         """One update on a batch of windows; returns the logged statistics as one tensor."""
         policy = self.policy
         mask = data.mask
+        seq_len, n_seq = mask.shape
         n_levels = len(self.level_gammas)
-        targets = self.compute_targets(data)
+        # Fresh neuronal noise for the three passes (targets A and B, training), drawn at once
+        noise = policy.core.draw_noise(seq_len + 1, 3 * n_seq, self.device)
+        if policy.has_fast_backward:  # the training pass joins the target passes; backward by hand
+            targets, training_outputs = self._replay_passes(data, noise, with_training_pass=True)
+        else:
+            target_noise = [None if n is None else n[:, : 2 * n_seq] for n in noise]
+            targets, training_outputs = self._replay_passes(data, target_noise, with_training_pass=False)
 
-        values, means, _ = policy.forward_sequence(data.observations, data.initial_states)
-        # Means over all entries, masked ones included, as the original's mean squared errors
-        value_errors = (targets.values - values) ** 2 * mask
-        critic_loss = self.critic_loss_scale * value_errors.sum() / value_errors.numel()
-        mean_errors = (targets.means - means) ** 2 * mask.unsqueeze(-1)
-        actor_loss = self.actor_loss_scale * mean_errors.sum() / (n_levels * mean_errors.numel())
+        def losses(values: th.Tensor, means: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+            # Means over all entries, masked ones included, as the original's mean squared errors
+            value_errors = (targets.values - values) ** 2 * mask
+            mean_errors = (targets.means - means) ** 2 * mask.unsqueeze(-1)
+            critic_loss = self.critic_loss_scale * value_errors.sum() / value_errors.numel()
+            actor_loss = self.actor_loss_scale * mean_errors.sum() / (n_levels * mean_errors.numel())
+            level_errors.append(value_errors.detach().sum(dim=(1, 2)))  # kept for the per-level logging
+            return critic_loss, actor_loss
+
+        level_errors: list[th.Tensor] = []
+        if training_outputs is not None:
+            x = policy._flatten(data.observations)
+            (critic_loss, actor_loss), (critic_grads, actor_grads) = policy.gradients_from_outputs(
+                x, data.initial_states, training_outputs, losses
+            )
+        else:
+            training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
+            (critic_loss, actor_loss), (critic_grads, actor_grads) = policy.loss_gradients(
+                data.observations, data.initial_states, losses, noise=training_noise, fast=False
+            )
         if not bool(th.isfinite(critic_loss) & th.isfinite(actor_loss)):
             raise RuntimeError(
                 f"ReMASTER stopped: non-finite loss (critic_loss={critic_loss.item()}, actor_loss="
                 f"{actor_loss.item()}) at update {self._n_updates}; the weights were not changed"
             )
-
         # Two optimisers over all parameters, each with the gradient of its own loss (spec 3.5)
-        params = [p for p in policy.parameters() if p.requires_grad]
-        critic_grads = th.autograd.grad(critic_loss, params, retain_graph=True, allow_unused=True)
-        actor_grads = th.autograd.grad(actor_loss, params, allow_unused=True)
+        params = policy.trainable_parameters()
         for optimizer, grads in ((policy.critic_optimizer, critic_grads), (policy.actor_optimizer, actor_grads)):
             for param, grad in zip(params, grads):
                 param.grad = grad
@@ -454,7 +491,7 @@ class ReMASTER(OffPolicyAlgorithm):
 
         with th.no_grad():
             n_live = mask.sum().clamp(min=1.0)
-            level_losses = value_errors.sum(dim=(1, 2)) / n_live
+            level_losses = level_errors[0] / n_live
             rho_mean = (targets.rho * mask).sum() / n_live
             clipped = (targets.rho_clipped.float() * mask).sum() / n_live
             return th.cat([th.stack([critic_loss.detach(), actor_loss.detach(), rho_mean, clipped]), level_losses])

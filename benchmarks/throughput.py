@@ -1,0 +1,168 @@
+"""
+Training speed of ReMASTER against SB3 peers and a plain-PyTorch reference update, in one run.
+
+    python benchmarks/throughput.py [--quick] [--json PATH]
+
+Everything runs on SequentialTargets-v0 with one torch thread. Figures from different runs or
+machines are not comparable; compare the ratios inside one run. ``--quick`` finishes within ~60 s.
+
+Measured:
+- training throughput (env steps per second inside ``learn``, the warm-up excluded) of ReMASTER
+  (MTSRNN at the paper's settings), ReMASTER with the LSTM core, SB3 SAC (MlpPolicy, defaults) and
+  sb3-contrib RecurrentPPO (MlpLstmPolicy, defaults);
+- ReMASTER's time per update (``train()`` with one gradient step, sampling included) against the
+  plain reference (``benchmarks/reference_update.py``) on the same batch shapes;
+- acting time per env step (the policy step, the noise and the bookkeeping in ``_sample_action``);
+- how the update time grows with the sequence length (10, 25, 50) and the level sizes.
+"""
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+import torch as th
+from sb3_contrib import RecurrentPPO
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from reference_update import make_plain, plain_update  # noqa: E402
+
+from sb3_remaster import ReMASTER  # noqa: E402
+
+ENV_ID = "SequentialTargets-v0"
+
+
+class TimeAfterWarmup(BaseCallback):
+    """Clock from the first step after ``warmup`` steps to the end of training."""
+
+    def __init__(self, warmup: int) -> None:
+        super().__init__()
+        self.warmup = warmup
+        self.start_time: float | None = None
+        self.start_steps = 0
+
+    def _on_step(self) -> bool:
+        if self.start_time is None and self.num_timesteps >= self.warmup:
+            self.start_time, self.start_steps = time.perf_counter(), self.num_timesteps
+        return True
+
+    def steps_per_second(self) -> float:
+        assert self.start_time is not None
+        return (self.num_timesteps - self.start_steps) / (time.perf_counter() - self.start_time)
+
+
+def training_throughput(model, warmup: int, steps: int) -> float:
+    clock = TimeAfterWarmup(warmup)
+    model.learn(total_timesteps=warmup + steps, callback=clock)
+    return clock.steps_per_second()
+
+
+def timed(fn, repeats: int) -> float:
+    """Median seconds of ``fn()`` over ``repeats`` calls (after two warm-up calls)."""
+    fn(), fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def filled_remaster(**kwargs) -> ReMASTER:
+    model = ReMASTER("MtsrnnPolicy", ENV_ID, learning_starts=10**9, seed=0, **kwargs)
+    model.learn(total_timesteps=3000)  # collect only
+    return model
+
+
+def update_ms(model: ReMASTER, repeats: int) -> float:
+    return 1e3 * timed(lambda: model.train(gradient_steps=1, batch_size=model.batch_size), repeats)
+
+
+def reference_update_ms(model: ReMASTER, sizes, repeats: int) -> float:
+    net, optimizers = make_plain(sizes)
+    data = model.replay_buffer.sample(model.batch_size)
+    args = (data.observations, data.next_observations, data.actions, data.rewards, data.dones, data.mask)
+    return 1e3 * timed(lambda: plain_update(net, optimizers, *args, data.behaviour_log_probs), repeats)
+
+
+def act_us(n_envs: int, repeats: int) -> float:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    model = ReMASTER("MtsrnnPolicy", make_vec_env(ENV_ID, n_envs=n_envs, seed=0), learning_starts=10**9, seed=0)
+    model.learn(total_timesteps=10 * n_envs)  # sets up _last_obs and the rollout state
+    return 1e6 * timed(lambda: model._sample_action(0, None, n_envs), repeats) / n_envs
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return dict(cpu=cpu, cores=os.cpu_count(), torch=th.__version__, threads=th.get_num_threads(), python=platform.python_version())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="short measurements (about a minute)")
+    parser.add_argument("--json", default=None, help="write the results to this JSON file")
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    steps = 300 if args.quick else 4000
+    repeats = 15 if args.quick else 60
+    results: dict = dict(machine=machine(), quick=args.quick)
+
+    def report(key, value, unit):
+        results[key] = value
+        print(f"{key:32s} {value:10.2f} {unit}", flush=True)
+
+    # Training throughput, warm-up excluded
+    report("remaster_steps_per_s", training_throughput(ReMASTER("MtsrnnPolicy", ENV_ID, seed=0), 2560, steps), "steps/s")
+    lstm = ReMASTER("MtsrnnPolicy", ENV_ID, policy_kwargs=dict(rnn_type="lstm"), seed=0)
+    report("lstm_steps_per_s", training_throughput(lstm, 2560, steps), "steps/s")
+    report("sac_steps_per_s", training_throughput(SAC("MlpPolicy", ENV_ID, seed=0), 100, steps), "steps/s")
+    ppo = RecurrentPPO("MlpLstmPolicy", ENV_ID, seed=0)
+    report("recurrent_ppo_steps_per_s", training_throughput(ppo, 0, 512 if args.quick else 4096), "steps/s")
+    results["remaster_over_sac"] = results["remaster_steps_per_s"] / results["sac_steps_per_s"]
+
+    # One update, against the plain reference on the same shapes
+    model = filled_remaster()
+    report("update_ms", update_ms(model, repeats), "ms")
+    report("reference_update_ms", reference_update_ms(model, (100, 50), repeats), "ms")
+    results["update_speedup"] = results["reference_update_ms"] / results["update_ms"]
+    model.policy.fast_backward = False
+    report("autograd_update_ms", update_ms(model, repeats), "ms  (fast_backward=False)")
+
+    # Acting
+    report("act_us", act_us(1, 20 * repeats), "us per env step (1 env)")
+    report("act_us_8_envs", act_us(8, 5 * repeats), "us per env step (8 envs)")
+
+    # Scaling of the update
+    results["update_ms_by_sequence_length"] = {}
+    for seq_len in (10, 25, 50):
+        ms = update_ms(filled_remaster(sequence_length=seq_len), repeats)
+        results["update_ms_by_sequence_length"][seq_len] = ms
+        print(f"update_ms sequence_length={seq_len:<3d}      {ms:10.2f} ms", flush=True)
+    results["update_ms_by_level_sizes"] = {}
+    for sizes in ((50, 25), (100, 50), (200, 100)):
+        ms = update_ms(filled_remaster(policy_kwargs=dict(level_sizes=sizes)), repeats)
+        results["update_ms_by_level_sizes"][str(sizes)] = ms
+        print(f"update_ms level_sizes={str(sizes):11s} {ms:10.2f} ms", flush=True)
+
+    print(
+        f"\nReMASTER/SAC throughput {results['remaster_over_sac']:.1f}x, update {results['update_speedup']:.1f}x "
+        f"faster than the plain reference; {results['machine']}"
+    )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
