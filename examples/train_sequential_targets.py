@@ -34,6 +34,7 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--tensorboard-log", default=None, help="TensorBoard log directory")
     parser.add_argument("--save", default=None, help="save the trained model to this path")
+    parser.add_argument("--monitor", default=None, help="write every episode (return, length, success) to this CSV")
     args = parser.parse_args()
 
     if args.quick:
@@ -45,7 +46,7 @@ def main() -> None:
         timesteps, episodes = args.timesteps, args.episodes
     th.set_num_threads(1)  # small matrices: one thread is fastest
 
-    env = gym.make("SequentialTargets-v0", sequence=sequence)
+    env = Monitor(gym.make("SequentialTargets-v0", sequence=sequence), args.monitor, info_keywords=("is_success",))
     model = ReMASTER(
         "MtsrnnPolicy",
         env,

@@ -30,7 +30,7 @@ def small_model(rnn_type: str = "mtsrnn", env="SequentialTargets-v0", n_envs: in
 @pytest.mark.parametrize("n_envs", [1, 2])
 def test_run(rnn_type, n_envs):
     model = small_model(rnn_type, n_envs=n_envs)
-    model.learn(total_timesteps=300)
+    model.learn(total_timesteps=300, progress_bar=True)
     assert model.num_timesteps >= 300
     assert model._n_updates > 0
     assert model.replay_buffer.pos * n_envs == model.num_timesteps
@@ -54,7 +54,7 @@ def test_default_construction_matches_paper():
 
 def test_episode_budget_stops_exactly():
     model = small_model()
-    model.learn(max_episodes=3)
+    model.learn(max_episodes=3, progress_bar=True)
     assert model._episode_num == 3
     model.learn(max_episodes=2, reset_num_timesteps=False)
     assert model._episode_num == 5

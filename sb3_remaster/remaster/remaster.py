@@ -14,6 +14,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from tqdm.rich import tqdm
 from stable_baselines3.common.utils import FloatSchedule, update_learning_rate
 
 from sb3_remaster.common.buffers import SequenceReplayBuffer
@@ -35,9 +36,7 @@ class EpisodeProgressBar(ProgressBarCallback):
         self.max_episodes = max_episodes
 
     def _on_training_start(self) -> None:
-        super()._on_training_start()
-        self.pbar.reset(total=self.max_episodes)
-        self.pbar.set_description("episodes")
+        self.pbar = tqdm(total=self.max_episodes, desc="episodes")
 
     def _on_step(self) -> bool:
         self.pbar.update(int(np.sum(self.locals["dones"])))
@@ -273,8 +272,12 @@ class ReMASTER(OffPolicyAlgorithm):
         return math.exp(-self.neuronal_noise_decay * self.schedule_episode)
 
     def _apply_noise_schedules(self) -> None:
-        self.policy.core.noise_multiplier = self.neuronal_noise_multiplier
-        self.policy.action_std = self.action_noise_amplitude
+        # Set only on change: nn.Module attribute writes are slow, and this runs every step
+        multiplier, amplitude = self.neuronal_noise_multiplier, self.action_noise_amplitude
+        if self.policy.core.noise_multiplier != multiplier:
+            self.policy.core.noise_multiplier = multiplier
+        if self.policy.action_std != amplitude:
+            self.policy.action_std = amplitude
 
     def restart_schedules(
         self, action_noise_decay: float | None = None, neuronal_noise_decay: float | None = None
