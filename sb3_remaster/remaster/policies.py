@@ -278,6 +278,12 @@ class ReMASTERPolicy(BasePolicy):
         _, means, new_state = self.forward_sequence(observation.unsqueeze(0), state, deterministic=deterministic)
         return means[0], new_state
 
+    def set_training_mode(self, mode: bool) -> None:
+        # SB3 switches modes around every rollout (every 2 steps here); walking the submodules each
+        # time costs more than a step of the network, so only switch on a change
+        if mode != self.training:
+            super().set_training_mode(mode)
+
     def act(
         self, observation: np.ndarray, state: RNNState, episode_starts: np.ndarray
     ) -> tuple[np.ndarray, RNNState]:
