@@ -1,0 +1,455 @@
+"""The consecutive relearning experiment: protocol, variants, resumable runs, sweeps and plots (tiny settings)."""
+
+import copy
+import hashlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_remaster.experiments import (
+    CSV_COLUMNS,
+    LOW_LEVEL_FROZEN_PARAMETERS,
+    VARIANTS,
+    get_variant,
+    make_protocol,
+    plot_results,
+    read_episode_log,
+    resolve_settings,
+    run_experiment,
+    run_sweep,
+)
+from sb3_remaster.experiments.cli import main as cli_main
+from sb3_remaster.experiments.cli import parse_override
+from sb3_remaster.experiments.protocol import PAPER_PROTOCOL, parse_seeds
+
+#: Small networks, buffer and episodes, so that a whole protocol takes a second or two.
+TINY = {
+    "policy.level_sizes": [8, 4],
+    "lstm:policy.level_sizes": [8],
+    "buffer_size": 3000,
+    "learning_starts": 24,
+    "batch_size": 4,
+    "sequence_length": 8,
+    "env.max_episode_steps": 24,
+}
+TINY_PROTOCOL = make_protocol([3, 3, 3], decay_episodes=[30, 10, 10])
+
+
+def amplitude(phase_episode, decay_episodes):
+    return 0.75 * math.exp(-phase_episode / decay_episodes) + 0.1
+
+
+def snapshot(model):
+    params = {name: p.detach().clone() for name, p in model.policy.named_parameters()}
+    optimisers = [
+        copy.deepcopy(opt.state_dict())
+        for opt in (model.policy.critic_optimizer, model.policy.actor_optimizer)
+    ]
+    return params, optimisers
+
+
+def same_state(a, b):
+    if isinstance(a, th.Tensor):
+        return isinstance(b, th.Tensor) and th.equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same_state(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(same_state(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+# ----- variants, protocol, arguments ---------------------------------------------------------------
+def test_variant_registry():
+    expected = {
+        "remaster",
+        "remaster-det",
+        "remaster-single-v",
+        "lstm",
+        "remaster-high-det",
+        "remaster-low-det",
+        "remaster-lf",
+        "control",
+        "swap-gamma",
+        "swap-tau",
+        "medium",
+    }
+    assert expected <= set(VARIANTS)
+    for variant in VARIANTS.values():
+        assert variant.paper and variant.description and variant.label
+    assert get_variant("remaster-det").policy_kwargs["noise_std"] == 0.0
+    assert get_variant("remaster-single-v").model_kwargs["single_value"] is True
+    assert get_variant("lstm").policy_kwargs["rnn_type"] == "lstm"
+    assert get_variant("remaster-high-det").policy_kwargs["noise_std"] == (0.2, 0.0)
+    assert get_variant("remaster-low-det").policy_kwargs["noise_std"] == (0.0, 0.2)
+    assert get_variant("swap-gamma").model_kwargs["gamma"] == (0.98, 0.92)
+    assert get_variant("swap-tau").policy_kwargs["timescales"] == (8.0, 2.0)
+    assert get_variant("swap-tau").model_kwargs["gamma"] == (0.92, 0.98)
+    assert get_variant("medium").policy_kwargs["timescales"] == (4.0, 4.0)
+    assert get_variant("medium").model_kwargs["gamma"] == (0.96, 0.96)
+    assert get_variant("remaster-lf").hooks == ((3, "freeze_low_level"),)
+    assert get_variant("control").phases == (3,)
+    with pytest.raises(TypeError):
+        get_variant("remaster-det").policy_kwargs["noise_std"] = 0.1  # type: ignore[index]
+    with pytest.raises(ValueError, match="unknown variant"):
+        get_variant("remaster-typo")
+
+
+def test_paper_protocol_and_parsing():
+    assert [(p.sequence, p.episodes, p.decay_episodes) for p in PAPER_PROTOCOL] == [
+        ("RGB", 12000, 3000.0),
+        ("GBR", 3000, 750.0),
+        ("BGR", 3000, 750.0),
+    ]
+    assert parse_seeds("0-3,7,2") == [0, 1, 2, 3, 7]
+    assert parse_override("policy.level_sizes=[20, 10]") == ("policy.level_sizes", [20, 10])
+    assert parse_override("rho_max=inf") == ("rho_max", math.inf)
+    assert parse_override("env.render_mode=rgb_array") == ("env.render_mode", "rgb_array")
+    with pytest.raises(ValueError):
+        make_protocol([10, 5], sequences=["RGB"])
+    with pytest.raises(ValueError):
+        make_protocol([10], sequences=["RGX"])
+    with pytest.raises(ValueError):
+        parse_seeds("3-1")
+
+
+def test_overrides_resolve_and_reject():
+    settings = resolve_settings(get_variant("lstm"), TINY)
+    assert settings.policy_kwargs == {"rnn_type": "lstm", "level_sizes": [8]}  # the scoped key wins
+    assert settings.env_kwargs == {"max_episode_steps": 24}
+    assert settings.model_kwargs["buffer_size"] == 3000
+    assert resolve_settings(get_variant("remaster"), TINY).policy_kwargs == {"level_sizes": [8, 4]}
+    for bad in (
+        {"action_noise_decay": 0.1},
+        {"seed": 3},
+        {"no_such_arg": 1},
+        {"policy.nope": 1},
+        {"env.sequence": "R"},
+        {"typo:buffer_size": 1},
+    ):
+        with pytest.raises(ValueError):
+            resolve_settings(get_variant("remaster"), bad)
+
+
+def test_plans_that_do_not_fit_are_refused_before_anything_is_written(tmp_path):
+    with pytest.raises(ValueError, match="phase 3"):
+        run_experiment("remaster-lf", 0, tmp_path, protocol=make_protocol([3, 3]), overrides=TINY)
+    lstm = {**TINY, "policy.rnn_type": "lstm", "policy.level_sizes": [8]}
+    with pytest.raises(ValueError, match="LSTM"):
+        run_experiment("remaster-lf", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=lstm)
+    with pytest.raises(ValueError, match="runs phases"):
+        run_sweep(["control"], [0], tmp_path, protocol=make_protocol([3, 3]), show_progress=False)
+    assert not any(tmp_path.iterdir())
+
+
+# ----- the protocol's phase changes ----------------------------------------------------------------
+class _StepRecorder(BaseCallback):
+    def __init__(self, log):
+        super().__init__()
+        self.log = log
+
+    def _on_step(self):
+        self.log.append((self.model.num_timesteps - self.model._warmup_start_timestep, self.model._n_updates))
+        return True
+
+
+def test_phase_changes_reset_buffer_and_schedules_keep_weights(tmp_path):
+    events, steps = {}, {}
+
+    def on_phase(event, model, phase):
+        if event == "phase_end":
+            events[("end", phase.index)] = snapshot(model)
+            return
+        events[("start", phase.index)] = snapshot(model)
+        buffer = model.replay_buffer
+        assert buffer.pos == 0 and not buffer.full
+        assert model.schedule_episode == 0
+        assert model.action_noise_amplitude == pytest.approx(0.85)
+        assert model.neuronal_noise_multiplier == 1.0
+        assert (
+            model.action_noise_decay == model.neuronal_noise_decay == pytest.approx(1 / phase.decay_episodes)
+        )
+        assert model._warmup_start_timestep == model.num_timesteps
+        assert model.env.get_attr("sequence")[0] == phase.sequence
+        steps[phase.index] = [(0, model._n_updates)]
+
+    result = run_experiment(
+        "remaster",
+        0,
+        tmp_path,
+        protocol=TINY_PROTOCOL,
+        overrides=TINY,
+        phase_callback=on_phase,
+        callbacks=lambda model, phase: [_StepRecorder(steps[phase.index])],
+    )
+    assert result.status == "finished"
+    for phase in (2, 3):
+        (end_params, end_opts), (start_params, start_opts) = (
+            events[("end", phase - 1)],
+            events[("start", phase)],
+        )
+        assert same_state(end_params, start_params)  # weights carried over
+        assert same_state(end_opts, start_opts)  # optimiser state (RMSProp statistics) carried over
+        assert end_opts[0]["state"]  # ... and it is not empty
+    # The warm-up repeats in every phase: no update in its first `learning_starts` steps, updates after
+    for phase, log in steps.items():
+        updates_at_start = log[0][1]
+        assert all(n == updates_at_start for t, n in log if t <= TINY["learning_starts"])
+        assert log[-1][1] > updates_at_start
+    log = read_episode_log(result.run_dir / "episodes.csv")
+    assert len(log["phase"]) == 9
+    assert list(log["phase"]) == [1] * 3 + [2] * 3 + [3] * 3
+    assert list(log["phase_episode"]) == [0, 1, 2] * 3
+    assert list(log["episode"]) == list(range(9))
+    for phase, episode, noise in zip(log["phase"], log["phase_episode"], log["action_noise"]):
+        decay = TINY_PROTOCOL.phase(int(phase)).decay_episodes
+        assert noise == pytest.approx(amplitude(episode, decay), rel=1e-5)
+    assert np.all(log["neuronal_noise_low"][log["phase_episode"] == 0] == 0.2)
+    assert (result.run_dir / "done.json").exists() and not (result.run_dir / "checkpoint").exists()
+    assert all((result.run_dir / f"model_phase{k}.zip").exists() for k in (1, 2, 3))
+    assert any((result.run_dir / "tb").iterdir())
+    # A finished run is skipped
+    assert run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY).status == "skipped"
+    # ... and a restart with other settings is refused
+    with pytest.raises(ValueError, match="other settings"):
+        run_experiment("remaster", 0, tmp_path, protocol=make_protocol([3, 3, 4]), overrides=TINY)
+
+
+def test_lf_freezes_low_level_bit_identically_through_phase3(tmp_path):
+    snaps = {}
+
+    def on_phase(event, model, phase):
+        snaps[(event, phase.index)] = snapshot(model)[0]
+        snaps[(event, phase.index, "updates")] = model._n_updates
+        if event == "phase_start" and phase.index == 3:
+            trainable = {name for name, p in model.policy.named_parameters() if p.requires_grad}
+            assert trainable.isdisjoint(LOW_LEVEL_FROZEN_PARAMETERS)
+
+    run_experiment(
+        "remaster-lf", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY, phase_callback=on_phase
+    )
+    assert snaps[("phase_end", 3, "updates")] > snaps[("phase_start", 3, "updates")]
+    start, end = snaps[("phase_start", 3)], snaps[("phase_end", 3)]
+    for name in start:
+        if name in LOW_LEVEL_FROZEN_PARAMETERS:
+            assert th.equal(start[name], end[name]), name
+            assert not th.equal(snaps[("phase_start", 2)][name], snaps[("phase_end", 2)][name]), (
+                name
+            )  # learns in 2
+        else:
+            assert not th.equal(start[name], end[name]), name
+    # W12 (low -> high) and W21 (high -> low) keep learning, as the spec lists
+    assert {"core.bottom_up_weights.0", "core.top_down_weights.0"} <= set(start) - set(
+        LOW_LEVEL_FROZEN_PARAMETERS
+    )
+
+
+def test_lf_freeze_survives_a_signal_and_resume(tmp_path):
+    class StopInPhase3(BaseCallback):
+        def _on_step(self):
+            if self.model.schedule_episode == 1 and self.locals["dones"][0]:
+                os.kill(os.getpid(), signal.SIGTERM)  # handled: checkpoint at the episode end, then stop
+            return True
+
+    protocol = make_protocol([3, 3, 4], decay_episodes=[30, 10, 10])
+    first = run_experiment(
+        "remaster-lf",
+        1,
+        tmp_path,
+        protocol=protocol,
+        overrides=TINY,
+        checkpoint_minutes=60,
+        handle_signals=True,
+        callbacks=lambda model, phase: [StopInPhase3()] if phase.index == 3 else [],
+    )
+    assert first.status == "interrupted" and first.episodes == 3 + 3 + 2
+    state = json.loads((first.run_dir / "checkpoint" / "state.json").read_text())
+    assert (state["phase"], state["phase_episodes"], state["buffer"]) == (3, 2, True)
+    frozen_seen = []
+
+    def on_phase(event, model, phase):
+        if phase.index == 3:
+            frozen_seen.append({n: p.detach().clone() for n, p in model.policy.named_parameters()})
+
+    second = run_experiment(
+        "remaster-lf", 1, tmp_path, protocol=protocol, overrides=TINY, phase_callback=on_phase
+    )
+    assert second.status == "finished"
+    from sb3_remaster import ReMASTER
+
+    phase2 = dict(ReMASTER.load(first.run_dir / "model_phase2.zip").policy.named_parameters())
+    final = dict(ReMASTER.load(first.run_dir / "model_final.zip").policy.named_parameters())
+    for name in LOW_LEVEL_FROZEN_PARAMETERS:
+        assert th.equal(phase2[name], final[name]), name
+    assert not th.equal(phase2["core.top_down_weights.0"], final["core.top_down_weights.0"])
+    log = read_episode_log(first.run_dir / "episodes.csv")
+    assert list(log["phase_episode"][log["phase"] == 3]) == [0, 1, 2, 3]
+
+
+def test_control_runs_phase3_only_from_fresh_weights(tmp_path):
+    result = run_experiment("control", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY)
+    log = read_episode_log(result.run_dir / "episodes.csv")
+    assert set(log["sequence"]) == {"BGR"} and set(log["phase"]) == {3} and len(log["phase"]) == 3
+    assert log["action_noise"][1] == pytest.approx(amplitude(1, 10), rel=1e-5)  # the phase-3 decay
+    assert sorted(p.name for p in result.run_dir.glob("model_phase*.zip")) == ["model_phase3.zip"]
+
+
+# ----- sweeps and plots ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    result = run_sweep(
+        ["remaster", "remaster-det"],
+        [0],
+        out,
+        protocol=TINY_PROTOCOL,
+        overrides=TINY,
+        workers=2,
+        show_progress=False,
+    )
+    return out, result
+
+
+def test_sweep_runs_jobs_through_the_process_pool(local_sweep):
+    out, result = local_sweep
+    assert sorted(result.finished) == ["remaster seed 0", "remaster-det seed 0"] and result.ok
+    for variant in ("remaster", "remaster-det"):
+        run_dir = out / variant / "seed_0"
+        assert (run_dir / "done.json").exists()
+        assert len(read_episode_log(run_dir / "episodes.csv")["phase"]) == 9
+    again = run_sweep(
+        ["remaster", "remaster-det"], [0], out, protocol=TINY_PROTOCOL, overrides=TINY, show_progress=False
+    )
+    assert sorted(again.skipped) == ["remaster seed 0", "remaster-det seed 0"] and not again.finished
+
+
+def test_det_has_zero_neuronal_noise(local_sweep):
+    out, _ = local_sweep
+    det = read_episode_log(out / "remaster-det" / "seed_0" / "episodes.csv")
+    assert np.all(det["neuronal_noise_low"] == 0) and np.all(det["neuronal_noise_high"] == 0)
+    full = read_episode_log(out / "remaster" / "seed_0" / "episodes.csv")
+    assert np.all(full["neuronal_noise_low"] > 0) and np.all(full["neuronal_noise_high"] > 0)
+    from sb3_remaster import ReMASTER
+
+    model = ReMASTER.load(out / "remaster-det" / "seed_0" / "model_final.zip")
+    assert model.policy.core.noise_std == (0.0, 0.0)
+
+
+def test_plot_draws_the_sweep(local_sweep, capsys):
+    out, _ = local_sweep
+    written = plot_results(out, window=2, last=2)
+    for kind in ("png", "pdf", "table_png", "table_pdf", "table_md", "table_csv"):
+        assert written[kind].exists() and written[kind].stat().st_size > 0, kind
+    table = written["table_md"].read_text()
+    assert "ReMASTER" in table and "ReMASTER-det." in table and "(1)" in table
+    assert cli_main(["plot", str(out), "--window", "2", "--output", str(out / "cli" / "fig")]) == 0
+    assert (out / "cli" / "fig.png").exists() and (out / "cli" / "fig.pdf").exists()
+    assert "phase 3" in capsys.readouterr().out
+
+
+def test_sweep_through_a_local_ray_instance(tmp_path):
+    pytest.importorskip("ray")
+    result = run_sweep(
+        ["remaster", "lstm"],
+        [0],
+        tmp_path,
+        protocol=TINY_PROTOCOL,
+        overrides=TINY,
+        backend="ray",
+        workers=2,
+        show_progress=False,
+    )
+    assert sorted(result.finished) == ["lstm seed 0", "remaster seed 0"] and result.ok
+    assert (tmp_path / "lstm" / "seed_0" / "done.json").exists()
+    written = plot_results(tmp_path, window=2)
+    assert "LSTM" in written["table_md"].read_text()
+
+
+# ----- resume after a kill ---------------------------------------------------------------------------
+def _cli_run(out, extra=()):
+    args = [
+        sys.executable,
+        "-m",
+        "sb3_remaster.experiments",
+        "run",
+        "--variant",
+        "remaster",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--episodes",
+        "2,30,2",
+        "--decay-episodes",
+        "30,10,10",
+        "--checkpoint-minutes",
+        "0",
+        "--no-progress",
+        *extra,
+    ]
+    for key, value in TINY.items():
+        args += ["--set", f"{key}={json.dumps(value)}"]
+    return args
+
+
+def _sha(path):
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def test_run_killed_mid_phase_resumes_without_repeating(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    run_dir = tmp_path / "remaster" / "seed_3"
+    process = subprocess.Popen(_cli_run(tmp_path), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    state_path = run_dir / "checkpoint" / "state.json"
+    deadline = time.monotonic() + 60
+    try:
+        while True:
+            assert process.poll() is None, process.stdout.read().decode()  # still running
+            assert time.monotonic() < deadline, "no phase-2 checkpoint in time"
+            state = json.loads(state_path.read_text()) if state_path.exists() else None
+            if state and state["phase"] == 2 and state["phase_started"] and state["phase_episodes"] >= 3:
+                break
+            time.sleep(0.01)
+        process.kill()  # SIGKILL: no chance to clean up
+        process.wait()
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert not (run_dir / "done.json").exists()
+    before = read_episode_log(run_dir / "episodes.csv")
+    phase1_lines = [
+        line for line in (run_dir / "episodes.csv").read_text().splitlines() if line.startswith("1,")
+    ]
+    phase1_model = _sha(run_dir / "model_phase1.zip")
+    assert 3 <= np.sum(before["phase"] == 2) < 30
+
+    finished = subprocess.run(_cli_run(tmp_path), env=env, capture_output=True, text=True, timeout=120)
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    assert "finished" in finished.stdout
+    log = read_episode_log(run_dir / "episodes.csv")
+    assert list(log["episode"]) == list(range(34))  # nothing repeated, nothing missing
+    for phase, budget in ((1, 2), (2, 30), (3, 2)):
+        assert list(log["phase_episode"][log["phase"] == phase]) == list(range(budget))
+    # The finished part was not run again
+    assert [
+        line for line in (run_dir / "episodes.csv").read_text().splitlines() if line.startswith("1,")
+    ] == phase1_lines
+    assert _sha(run_dir / "model_phase1.zip") == phase1_model
+    # The schedules and the step count continue from the checkpoint
+    for phase, episode, noise in zip(log["phase"], log["phase_episode"], log["action_noise"]):
+        assert noise == pytest.approx(amplitude(episode, {1: 30, 2: 10, 3: 10}[int(phase)]), rel=1e-5)
+    same_phase = log["phase"][1:] == log["phase"][:-1]
+    assert np.all(np.diff(log["timesteps"])[same_phase] == log["steps"][1:][same_phase])
+    assert list(CSV_COLUMNS) == (run_dir / "episodes.csv").read_text().splitlines()[0].split(",")
+
+    again = subprocess.run(_cli_run(tmp_path), env=env, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 0 and "skipped" in again.stdout
