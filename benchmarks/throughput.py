@@ -28,6 +28,7 @@ import torch as th
 from sb3_contrib import RecurrentPPO
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from reference_update import make_plain, plain_update  # noqa: E402
@@ -91,8 +92,6 @@ def reference_update_ms(model: ReMASTER, sizes, repeats: int) -> float:
 
 
 def act_us(n_envs: int, repeats: int) -> float:
-    from stable_baselines3.common.env_util import make_vec_env
-
     model = ReMASTER("MtsrnnPolicy", make_vec_env(ENV_ID, n_envs=n_envs, seed=0), learning_starts=10**9, seed=0)
     model.learn(total_timesteps=10 * n_envs)  # sets up _last_obs and the rollout state
     return 1e6 * timed(lambda: model._sample_action(0, None, n_envs), repeats) / n_envs
@@ -130,6 +129,10 @@ def main() -> None:
     ppo = RecurrentPPO("MlpLstmPolicy", ENV_ID, seed=0)
     report("recurrent_ppo_steps_per_s", training_throughput(ppo, 0, 512 if args.quick else 4096), "steps/s")
     results["remaster_over_sac"] = results["remaster_steps_per_s"] / results["sac_steps_per_s"]
+    # 8 envs: acting is batched, and (SB3's train_freq counts VecEnv steps) one update per 16 env
+    # steps instead of 2, so this changes the replay ratio; gradient_steps=8 would keep it
+    vec_model = ReMASTER("MtsrnnPolicy", make_vec_env(ENV_ID, n_envs=8, seed=0), seed=0)
+    report("remaster_8_envs_steps_per_s", training_throughput(vec_model, 2560, 4 * steps), "steps/s (8 envs)")
 
     # One update, against the plain reference on the same shapes
     model = filled_remaster()
