@@ -602,3 +602,25 @@ def test_windows_stop_before_an_episode_start_even_without_a_done():
     live = mask > 0
     crossing = (ks[0] <= interrupted_at) & np.any(live & (ks > interrupted_at), axis=0)
     assert not crossing.any(), f"{crossing.sum()} windows cross, e.g. steps {ks[:, crossing][:, 0]}"
+
+
+def test_pickle_keeps_only_written_rows_until_full():
+    """Checkpoints of a partly filled buffer are small; loading restores the full-size arrays."""
+    import pickle
+
+    buffer = make_buffer(4000, 1)
+    Stream(1).add_to(buffer, 30)
+    full_size = sum(v.nbytes for v in vars(buffer).values() if isinstance(v, np.ndarray))
+    full_size += sum(a.nbytes for a in buffer.rnn_states)
+    data = pickle.dumps(buffer)
+    assert len(data) < full_size / 20
+    restored = pickle.loads(data)
+    for key, value in vars(buffer).items():
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(getattr(restored, key), value)
+            assert getattr(restored, key).dtype == value.dtype
+    for stored, back in zip(buffer.rnn_states, restored.rnn_states):
+        np.testing.assert_array_equal(stored, back)
+    assert restored.pos == buffer.pos and not restored.full
+    Stream(1, k0=30).add_to(restored, 5)  # it keeps working
+    assert restored.pos == 35

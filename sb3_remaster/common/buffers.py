@@ -82,6 +82,32 @@ class SequenceReplayBuffer(ReplayBuffer):
         self.episode_starts = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         self.behaviour_log_probs = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
 
+    def __getstate__(self) -> dict[str, Any]:
+        # Pickle (save_replay_buffer, checkpoints) only the rows written so far: at the paper's size
+        # the arrays take ~660 MB, most of it still zeros early in a phase
+        state = self.__dict__.copy()
+        if not self.full:
+            trimmed = [k for k, v in state.items() if isinstance(v, np.ndarray) and v.shape[:1] == (self.buffer_size,)]
+            for key in trimmed:
+                state[key] = state[key][: self.pos].copy()
+            state["rnn_states"] = tuple(array[: self.pos].copy() for array in self.rnn_states)
+            state["_trimmed_arrays"] = trimmed
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        trimmed = state.pop("_trimmed_arrays", None)
+        if trimmed is not None:
+
+            def padded(array: np.ndarray) -> np.ndarray:
+                full = np.zeros((state["buffer_size"], *array.shape[1:]), dtype=array.dtype)
+                full[: len(array)] = array
+                return full
+
+            for key in trimmed:
+                state[key] = padded(state[key])
+            state["rnn_states"] = tuple(padded(array) for array in state["rnn_states"])
+        self.__dict__.update(state)
+
     def add(  # type: ignore[override]
         self,
         obs: np.ndarray,
