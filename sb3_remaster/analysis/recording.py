@@ -30,10 +30,9 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-import sb3_remaster  # noqa: F401  (registers SequentialTargets-v0)
+from sb3_remaster.envs.sequential_targets import COLOURS  # registers SequentialTargets-v0 too
 
 FORMAT_VERSION = 1
-COLOURS = ("R", "G", "B")
 ENV_ID = "SequentialTargets-v0"
 
 Clamp = Mapping[int, tuple[Any, Any]]
