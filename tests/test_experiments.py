@@ -31,6 +31,7 @@ from sb3_remaster.experiments import (
 from sb3_remaster.experiments.cli import main as cli_main
 from sb3_remaster.experiments.cli import parse_override
 from sb3_remaster.experiments.protocol import PAPER_PROTOCOL, parse_seeds
+from sb3_remaster.remaster import ReMASTER
 
 #: Small networks, buffer and episodes, so that a whole protocol takes a second or two.
 TINY = {
@@ -453,3 +454,33 @@ def test_run_killed_mid_phase_resumes_without_repeating(tmp_path):
 
     again = subprocess.run(_cli_run(tmp_path), env=env, capture_output=True, text=True, timeout=60)
     assert again.returncode == 0 and "skipped" in again.stdout
+
+
+def test_a_finished_first_phase_extends_into_the_full_protocol(tmp_path):
+    phase1_only = make_protocol([3], sequences=["RGB"], decay_episodes=[30])
+    first = run_experiment("remaster", 0, tmp_path, protocol=phase1_only, overrides=TINY)
+    assert first.status == "finished"
+    run_dir = first.run_dir
+    phase1_lines = (run_dir / "episodes.csv").read_text().splitlines()
+    phase1_params, phase1_optimisers = snapshot(ReMASTER.load(run_dir / "model_phase1.zip"))
+    starts = {}
+
+    def on_phase(event, model, phase):
+        if event == "phase_start":
+            starts[phase.index] = (snapshot(model), model.num_timesteps, model.replay_buffer.size())
+
+    extended = run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY, phase_callback=on_phase)
+    assert extended.status == "finished"
+    assert list(starts) == [2, 3]  # phase 1 was not run again
+    (params, optimisers), timesteps, buffer_size = starts[2]
+    assert same_state(params, phase1_params) and same_state(optimisers, phase1_optimisers)
+    assert buffer_size == 0 and timesteps == int(read_episode_log(run_dir / "episodes.csv")["timesteps"][2])
+    lines = (run_dir / "episodes.csv").read_text().splitlines()
+    assert lines[: len(phase1_lines)] == phase1_lines and len(lines) == 1 + 9
+    config = json.loads((run_dir / "config.json").read_text())
+    assert len(config["protocol"]["phases"]) == 3 and len(config["extended_from"][0]["phases"]) == 1
+    assert (run_dir / "done.json").exists() and not (run_dir / "checkpoint").exists()
+    assert run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY).status == "skipped"
+    # Fewer phases than the run has, or other phases, are still refused
+    with pytest.raises(ValueError, match="other settings"):
+        run_experiment("remaster", 0, tmp_path, protocol=phase1_only, overrides=TINY)

@@ -13,7 +13,8 @@ Layout of a run directory ``OUT/<variant>/seed_<S>/``:
 - ``checkpoint/``: the latest checkpoint (model, replay buffer, ``state.json``), removed when the
   run finishes.
 - ``progress.json``: phase and episode counts, for the sweep's progress display.
-- ``done.json``: written last; a run that has it is skipped.
+- ``done.json``: written last; a run that has it is skipped, unless it is rerun with more phases
+  (the same protocol with phases added at the end), when it continues into them.
 """
 
 from __future__ import annotations
@@ -185,9 +186,20 @@ def run_dir_for(out: str | os.PathLike[str], variant: str | Variant, seed: int) 
     return Path(out) / get_variant(variant).name / f"seed_{int(seed)}"
 
 
+def _extends_protocol(stored: Mapping[str, Any], config: Mapping[str, Any]) -> bool:
+    """Whether ``config`` only adds phases after the stored run's, all else equal."""
+    if any(_plain(stored.get(key)) != _plain(config.get(key)) for key in COMPARED_CONFIG_KEYS if key != "protocol"):
+        return False
+    stored_phases = _plain(stored.get("protocol", {})).get("phases", [])
+    new_phases = _plain(config.get("protocol", {})).get("phases", [])
+    return len(stored_phases) < len(new_phases) and new_phases[: len(stored_phases)] == stored_phases
+
+
 def check_run_dir(run_dir: Path, config: Mapping[str, Any]) -> str:
     """
-    ``"new"``, ``"resume"`` or ``"done"`` for a run directory and the config of a (re)start.
+    ``"new"``, ``"resume"``, ``"done"`` or ``"extend"`` for a run directory and the config of a
+    (re)start. ``"extend"``: the directory holds the same run with fewer phases (say phase 1 of the
+    protocol), which continues into the added ones.
 
     :raises ValueError: if the directory holds a run with another config.
     """
@@ -195,6 +207,8 @@ def check_run_dir(run_dir: Path, config: Mapping[str, Any]) -> str:
     if not config_path.exists():
         return "new"
     stored = json.loads(config_path.read_text())
+    if _extends_protocol(stored, config):
+        return "extend"
     differences = [key for key in COMPARED_CONFIG_KEYS if _plain(stored.get(key)) != _plain(config.get(key))]
     if differences:
         details = "; ".join(
@@ -698,6 +712,34 @@ def _stop_on_signals(run: _Run, enabled: bool):
             signal.signal(signum, old)
 
 
+def _extend_run(run_dir: Path, config: Mapping[str, Any], device: str) -> None:
+    """
+    Turn a run of the first phases of ``config``'s protocol into a run of all of them. A finished
+    run gets a checkpoint at the boundary to the first added phase, made from its last phase's model
+    (with the optimiser state; the buffer is emptied at a phase start anyway). Each step can be
+    repeated after a kill: the checkpoint first, then ``done.json`` goes, then the new config.
+    """
+    stored = json.loads((run_dir / CONFIG_FILE).read_text())
+    if (run_dir / DONE_FILE).exists():
+        done_phases = stored["protocol"]["phases"]
+        next_phase = config["protocol"]["phases"][len(done_phases)]
+        model = ReMASTER.load(run_dir / f"model_phase{done_phases[-1]['index']}.zip", device=device)
+        rows = len(read_episode_log(run_dir / CSV_FILE)["phase"])
+        state = {
+            "phase": next_phase["index"],
+            "phase_started": False,
+            "phase_episodes": 0,
+            "csv_rows": rows,
+            "num_timesteps": model.num_timesteps,
+        }
+        Checkpoints(run_dir / CHECKPOINT_DIR).save(model, state, with_buffer=False)
+        (run_dir / DONE_FILE).unlink()
+    extended_from = [*stored.get("extended_from", []), stored["protocol"]]
+    write_json_atomic(
+        run_dir / CONFIG_FILE, {**config, "created": stored.get("created"), "extended_from": extended_from}
+    )
+
+
 def check_plan(variant: Variant, protocol: Protocol, settings: Settings) -> None:
     """Refuse a variant whose phases or hooks do not fit the protocol or its network."""
     indices = {phase.index for phase in protocol}
@@ -762,13 +804,16 @@ def run_experiment(
     check_plan(variant, protocol, settings)
     config = make_config(variant, seed, protocol, settings)
     run_dir = run_dir_for(out, variant, seed)
-    if check_run_dir(run_dir, config) == "done":
+    status = check_run_dir(run_dir, config)
+    if status == "done":
         done = read_json(run_dir / DONE_FILE) or {}
         return RunResult("skipped", run_dir, int(done.get("episodes", 0)), int(done.get("timesteps", 0)), 0.0)
     run_dir.mkdir(parents=True, exist_ok=True)
     if torch_threads is not None:
         th.set_num_threads(torch_threads)
     with _lock(run_dir):
+        if status == "extend":
+            _extend_run(run_dir, config, device)
         if not (run_dir / CONFIG_FILE).exists():
             write_json_atomic(run_dir / CONFIG_FILE, {**config, "created": time.time()})
         (run_dir / ERROR_FILE).unlink(missing_ok=True)
