@@ -225,13 +225,13 @@ def cmd_consistency(args: argparse.Namespace) -> int:
                 }
             )
         _say(f"{path}: " + ", ".join(f"{k} {v:.3f}" for k, v in result["levels"].items()) + f"  [{note}]")  # type: ignore[union-attr]
-    table = build_table(per_agent)
+    table = consistency.build_table(per_agent)
     out = args.out_dir
     files = [
         write_csv(os.path.join(out, "consistency_per_agent.csv"), per_agent),
         write_csv(os.path.join(out, "consistency_table.csv"), table),
     ]
-    markdown = table_markdown(table, center=args.center)
+    markdown = consistency.table_markdown(table, center=args.center)
     md_path = os.path.join(out, "consistency_table.md")
     with open(md_path, "w") as handle:
         handle.write(markdown)
@@ -240,86 +240,6 @@ def cmd_consistency(args: argparse.Namespace) -> int:
     _say(markdown)
     _say("wrote " + "\nwrote ".join(files))
     return 0
-
-
-def _level_order(level: str) -> int:
-    return {"high": 0, "low": 1, "single": 0}.get(level, 2)
-
-
-def build_table(per_agent: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Mean and std over agents per (variant, level, phase), with the paper's Table 1 value beside it."""
-    groups: dict[tuple[str, str, str], list[Mapping[str, Any]]] = {}
-    for row in per_agent:
-        groups.setdefault((row["variant"], row["level"], row["phase"]), []).append(row)
-    table = []
-    for (variant, level, phase), rows in groups.items():
-        mean, std, n = consistency.summarise([float(r["consistency"]) for r in rows])
-        number = consistency.paper_phase(phase)
-        ref = consistency.PAPER_TABLE1.get((variant, level))
-        paper = ref[number - 1] if ref is not None and number is not None else (math.nan, math.nan)
-        table.append(
-            {
-                "variant": variant,
-                "level": level,
-                "phase": phase,
-                "n_agents": n,
-                "mean": mean,
-                "std": std,
-                "mean_episodes_per_agent": float(np.mean([r["n_episodes"] for r in rows])),
-                "paper_mean": paper[0],
-                "paper_std": paper[1],
-                "paper_phase": number if number is not None else "",
-            }
-        )
-    variants = list(dict.fromkeys(r["variant"] for r in table))
-    phases = sorted(
-        dict.fromkeys(r["phase"] for r in table), key=lambda p: (consistency.paper_phase(p) or 9, p)
-    )
-    table.sort(
-        key=lambda r: (variants.index(r["variant"]), _level_order(r["level"]), phases.index(r["phase"]))
-    )
-    return table
-
-
-def table_markdown(table: Sequence[Mapping[str, Any]], center: bool = False) -> str:
-    """The layout of the paper's Table 1: one row per variant and level, one column per phase."""
-    phases = sorted(
-        dict.fromkeys(r["phase"] for r in table), key=lambda p: (consistency.paper_phase(p) or 9, p)
-    )
-    row_keys = list(dict.fromkeys((r["variant"], r["level"]) for r in table))
-    header = (
-        "| Network | "
-        + " | ".join(
-            f"{p}" + (f" (paper: phase {consistency.paper_phase(p)})" if consistency.paper_phase(p) else "")
-            for p in phases
-        )
-        + " |"
-    )
-    lines = [
-        "Consistency of RNN outputs in representing sub-goals"
-        + (" (centred profiles)" if center else "")
-        + ": ours mean ± std over agents [n agents], paper's Table 1 in brackets.",
-        "",
-        header,
-        "|" + "---|" * (len(phases) + 1),
-    ]
-    for variant, level in row_keys:
-        name = variant if level == "single" else f"{variant} ({level} level)"
-        cells = []
-        for phase in phases:
-            match = [
-                r for r in table if r["variant"] == variant and r["level"] == level and r["phase"] == phase
-            ]
-            if not match:
-                cells.append("")
-                continue
-            r = match[0]
-            cell = f"{consistency.format_mean_std(r['mean'], r['std'])} [{r['n_agents']}]"
-            if np.isfinite(r["paper_mean"]):
-                cell += f" (paper {consistency.format_mean_std(r['paper_mean'], r['paper_std'])})"
-            cells.append(cell)
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
 
 
 def cmd_pca(args: argparse.Namespace) -> int:

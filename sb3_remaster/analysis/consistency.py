@@ -11,7 +11,8 @@ mean over pairs and neurons.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -173,3 +174,83 @@ def format_mean_std(mean: float, std: float) -> str:
     if not np.isfinite(std):
         return f"{mean:.2f}"
     return f"{mean:.2f} ± {std:.2f}"
+
+
+def _level_order(level: str) -> int:
+    return {"high": 0, "low": 1, "single": 0}.get(level, 2)
+
+
+def build_table(per_agent: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Mean and std over agents per (variant, level, phase), with the paper's Table 1 value beside it."""
+    groups: dict[tuple[str, str, str], list[Mapping[str, Any]]] = {}
+    for row in per_agent:
+        groups.setdefault((row["variant"], row["level"], row["phase"]), []).append(row)
+    table = []
+    for (variant, level, phase), rows in groups.items():
+        mean, std, n = summarise([float(r["consistency"]) for r in rows])
+        number = paper_phase(phase)
+        ref = PAPER_TABLE1.get((variant, level))
+        paper = ref[number - 1] if ref is not None and number is not None else (math.nan, math.nan)
+        table.append(
+            {
+                "variant": variant,
+                "level": level,
+                "phase": phase,
+                "n_agents": n,
+                "mean": mean,
+                "std": std,
+                "mean_episodes_per_agent": float(np.mean([r["n_episodes"] for r in rows])),
+                "paper_mean": paper[0],
+                "paper_std": paper[1],
+                "paper_phase": number if number is not None else "",
+            }
+        )
+    variants = list(dict.fromkeys(r["variant"] for r in table))
+    phases = sorted(
+        dict.fromkeys(r["phase"] for r in table), key=lambda p: (paper_phase(p) or 9, p)
+    )
+    table.sort(
+        key=lambda r: (variants.index(r["variant"]), _level_order(r["level"]), phases.index(r["phase"]))
+    )
+    return table
+
+
+def table_markdown(table: Sequence[Mapping[str, Any]], center: bool = False) -> str:
+    """The layout of the paper's Table 1: one row per variant and level, one column per phase."""
+    phases = sorted(
+        dict.fromkeys(r["phase"] for r in table), key=lambda p: (paper_phase(p) or 9, p)
+    )
+    row_keys = list(dict.fromkeys((r["variant"], r["level"]) for r in table))
+    header = (
+        "| Network | "
+        + " | ".join(
+            f"{p}" + (f" (paper: phase {paper_phase(p)})" if paper_phase(p) else "")
+            for p in phases
+        )
+        + " |"
+    )
+    lines = [
+        "Consistency of RNN outputs in representing sub-goals"
+        + (" (centred profiles)" if center else "")
+        + ": ours mean ± std over agents [n agents], paper's Table 1 in brackets.",
+        "",
+        header,
+        "|" + "---|" * (len(phases) + 1),
+    ]
+    for variant, level in row_keys:
+        name = variant if level == "single" else f"{variant} ({level} level)"
+        cells = []
+        for phase in phases:
+            match = [
+                r for r in table if r["variant"] == variant and r["level"] == level and r["phase"] == phase
+            ]
+            if not match:
+                cells.append("")
+                continue
+            r = match[0]
+            cell = f"{format_mean_std(r['mean'], r['std'])} [{r['n_agents']}]"
+            if np.isfinite(r["paper_mean"]):
+                cell += f" (paper {format_mean_std(r['paper_mean'], r['paper_std'])})"
+            cells.append(cell)
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -129,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     plot.add_argument("--variants", type=parse_names, default=None, help="only these variants")
     plot.add_argument("--output", default=None, help="output path prefix (default DIR/success_rate)")
+    plot.add_argument(
+        "--complete-only", action="store_true", help="curves only of phases that a run finished (not of runs still going)"
+    )
 
     listing = commands.add_parser("variants", help="list the variants and the arguments they set")
     listing.add_argument("--markdown", action="store_true", help="as a Markdown table")
@@ -239,7 +242,12 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     from sb3_remaster.experiments.plotting import plot_results
 
     written = plot_results(
-        args.dir, window=args.window, last=args.final, variants=args.variants, output=args.output
+        args.dir,
+        window=args.window,
+        last=args.final,
+        variants=args.variants,
+        output=args.output,
+        complete_only=args.complete_only,
     )
     print(written["table_md"].read_text())
     for kind, path in written.items():

@@ -154,6 +154,7 @@ def plot_results(
     last: int = 1000,
     variants: Sequence[str] | None = None,
     output: str | os.PathLike[str] | None = None,
+    complete_only: bool = False,
 ) -> dict[str, Path]:
     """
     Draw the success-rate curves and write the final-success table of every run under ``root``.
@@ -164,6 +165,8 @@ def plot_results(
     :param variants: Only these variants (default: all found).
     :param output: Path prefix of the outputs (default ``root/success_rate``): ``PREFIX.png``,
         ``PREFIX.pdf``, and the table as ``PREFIX_final.md``, ``.csv``, ``.png`` and ``.pdf``.
+    :param complete_only: Draw a run's curve in a phase only once it finished the phase (runs still
+        going are left out; the table always counts finished phases only).
     :return: The written files by kind (``png``, ``pdf``, ``table_md``, ``table_csv``, ``table_png``,
         ``table_pdf``).
     """
@@ -199,7 +202,7 @@ def plot_results(
             curves = [
                 moving_average(run.success[phase], window)
                 for run in runs
-                if run.variant == name and _plotted(run, phase)
+                if run.variant == name and _plotted(run, phase) and (run.complete(phase) or not complete_only)
             ]
             if not curves:
                 continue

@@ -1,0 +1,512 @@
+"""
+Regenerate ``docs/results.md`` and every figure and table in ``docs/results/`` from the runs kept in
+the repository (``results/protocol/<variant>/seed_<s>/``: ``episodes.csv``, ``config.json``,
+``done.json`` and the ``model_phase<k>.zip`` of every finished phase)::
+
+    python examples/paper_results.py                 # a few minutes on one core
+    python examples/paper_results.py --skip-analyses # the curves and success tables only (seconds)
+
+The runs themselves come from the project's resumable sweep (about 1.5 h per agent and core)::
+
+    python -m sb3_remaster.experiments sweep --variants remaster,remaster-det,lstm --seeds 0-4 --out results/protocol
+
+What is computed (the choices are explained in the generated page):
+
+- success-rate curves per phase and the final success rate (last 1,000 episodes of each phase,
+  mean and S.E.M. over seeds): ``sb3_remaster.experiments.plot_results``;
+- how fast each phase is learned: episodes until the 100-episode success rate first reaches 0.8,
+  and the mean success over the first 3,000 episodes of the phase (the length of phases 2 and 3);
+- consistency of sub-goal representation (the paper's Table 1) of the model at the end of every
+  finished phase, from ``--consistency-episodes`` recorded evaluation episodes;
+- clamping the high (and low) level of one ReMASTER agent after phase 3 (the paper's Figure 5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_remaster import ReMASTER
+from sb3_remaster.analysis import consistency
+from sb3_remaster.analysis.__main__ import main as analysis_main
+from sb3_remaster.analysis.recording import record_episodes
+from sb3_remaster.experiments import plot_results, read_episode_log
+from sb3_remaster.experiments.plotting import RunData, load_runs, moving_average
+from sb3_remaster.experiments.variants import VARIANTS
+
+REPO = Path(__file__).resolve().parents[1]
+#: The variants of the paper's Figure 4 and Table 1 that this page reports, in this order.
+REPORTED_VARIANTS = ("remaster", "remaster-det", "lstm")
+#: Success rate (100-episode window) that counts as "learned" for the learning-speed table.
+LEARNED_AT = 0.8
+#: Episodes of the phase over which the early success rate is averaged (= the budget of phases 2, 3).
+EARLY_EPISODES = 3000
+
+
+# ----- small helpers -----------------------------------------------------------------------------
+def label(variant: str) -> str:
+    return VARIANTS[variant].label if variant in VARIANTS else variant
+
+
+def mean_sem(values: Sequence[float]) -> tuple[float, float, int]:
+    finite = np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64)
+    if len(finite) == 0:
+        return math.nan, math.nan, 0
+    sem = float(np.std(finite, ddof=1) / math.sqrt(len(finite))) if len(finite) > 1 else math.nan
+    return float(np.mean(finite)), sem, len(finite)
+
+
+def fmt(mean: float, sem: float, n: int, digits: int = 3) -> str:
+    if n == 0 or not np.isfinite(mean):
+        return "-"
+    spread = f" ± {sem:.{digits}f}" if np.isfinite(sem) else ""
+    return f"{mean:.{digits}f}{spread} (n={n})"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]) if rows else [])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def relative(path: Path, start: Path) -> str:
+    return os.path.relpath(path, start).replace(os.sep, "/")
+
+
+# ----- success and learning speed ----------------------------------------------------------------
+def episodes_to_learn(success: np.ndarray, threshold: float = LEARNED_AT, window: int = 100) -> float:
+    """Episodes until the trailing ``window``-episode success rate first reaches ``threshold``
+    (full windows only); NaN if it never does."""
+    if len(success) < window:
+        return math.nan
+    rate = moving_average(success, window)[window - 1 :]
+    hits = np.flatnonzero(rate >= threshold)
+    return float(hits[0] + window) if len(hits) else math.nan
+
+
+def learning_speed_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
+    rows = []
+    for run in runs:
+        for phase, success in sorted(run.success.items()):
+            if not run.complete(phase):
+                continue
+            rows.append(
+                {
+                    "variant": run.variant,
+                    "seed": run.seed,
+                    "phase": phase,
+                    "episodes_to_learned": episodes_to_learn(success),
+                    "early_success": float(np.mean(success[:EARLY_EPISODES])),
+                    "final_success_last_1000": float(np.mean(success[-1000:])),
+                }
+            )
+    return rows
+
+
+def run_time_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
+    """Per run and finished phase: episodes, env steps and wall time (first to last episode end)."""
+    rows = []
+    for run in runs:
+        log = read_episode_log(run.run_dir / "episodes.csv")
+        for phase in sorted(run.success):
+            if not run.complete(phase):
+                continue
+            rows_of_phase = log["phase"] == phase
+            wall = log["wall_time"][rows_of_phase]
+            rows.append(
+                {
+                    "variant": run.variant,
+                    "seed": run.seed,
+                    "phase": phase,
+                    "episodes": int(np.sum(rows_of_phase)),
+                    "env_steps": int(np.sum(log["steps"][rows_of_phase])),
+                    "minutes": round(float(wall[-1] - wall[0]) / 60.0, 1),
+                    "final_success_last_1000": round(float(np.mean(run.success[phase][-1000:])), 3),
+                    "final_success_last_100": round(float(np.mean(run.success[phase][-100:])), 3),
+                }
+            )
+    return rows
+
+
+# ----- analyses ----------------------------------------------------------------------------------
+def consistency_rows(runs: Sequence[RunData], episodes: int, seed: int) -> list[dict[str, Any]]:
+    """Consistency of every level of every finished phase's model, from recorded evaluation episodes."""
+    rows = []
+    for run in runs:
+        for phase in sorted(run.success):
+            model_path = run.run_dir / f"model_phase{phase}.zip"
+            if not run.complete(phase) or not model_path.exists():
+                continue
+            sequence = run.protocol.phase(phase).sequence
+            model = ReMASTER.load(model_path, device="cpu")
+            recording = record_episodes(
+                model,
+                {"sequence": sequence},
+                episodes,
+                seed=seed,
+                meta={"phase": sequence, "agent": f"{run.variant}/seed_{run.seed}"},
+            )
+            result = consistency.recording_consistency(recording, "successful")
+            for level, value in result["levels"].items():  # type: ignore[union-attr]
+                rows.append(
+                    {
+                        "variant": recording.meta["variant"],
+                        "run": f"{run.variant}/seed_{run.seed}",
+                        "phase": sequence,
+                        "level": level,
+                        "consistency": value,
+                        "n_episodes": result["n_episodes"],
+                        "selection": result["selection"],
+                    }
+                )
+            print(f"consistency {run.variant}/seed_{run.seed} phase {phase}: {result['levels']}", flush=True)
+    return rows
+
+
+def clamp_agent(runs: Sequence[RunData]) -> tuple[RunData, int] | None:
+    """The paper clamps "an agent after finishing the consecutive relearning task": the ReMASTER
+    run with the lowest seed that finished phase 3 (else phase 1, for a phase-1-only collection)."""
+    for phase in (3, 1):
+        candidates = [
+            run
+            for run in runs
+            if run.variant == "remaster" and run.complete(phase) and (run.run_dir / f"model_phase{phase}.zip").exists()
+        ]
+        if candidates:
+            return min(candidates, key=lambda run: run.seed), phase
+    return None
+
+
+def run_clamps(run: RunData, phase: int, out: Path, record_episodes_n: int, scenes: int) -> dict[str, Path]:
+    model = run.run_dir / f"model_phase{phase}.zip"
+    sequence = run.protocol.phase(phase).sequence
+    written = {}
+    for level in ("high", "low"):
+        folder = out / f"clamp_{level}"
+        code = analysis_main(
+            [
+                "clamp",
+                str(model),
+                "--level",
+                level,
+                "--sequence",
+                sequence,
+                "--record-episodes",
+                str(record_episodes_n),
+                "--select",
+                "successful",
+                "--episodes",
+                str(scenes),
+                "--out-dir",
+                str(folder),
+            ]
+        )
+        if code != 0:
+            raise RuntimeError(f"clamping the {level} level of {model} failed")
+        # The clamped episodes themselves (several MB) are not kept: the figure and summary are.
+        for recording in folder.glob("clamp_episodes_*.npz"):
+            recording.unlink()
+        written[level] = folder
+    return written
+
+
+# ----- the page ----------------------------------------------------------------------------------
+def _git_commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def build_page(
+    runs: Sequence[RunData],
+    out: Path,
+    doc: Path,
+    plots: Mapping[str, Path],
+    speed: Sequence[Mapping[str, Any]],
+    times: Sequence[Mapping[str, Any]],
+    consistency_table: Sequence[Mapping[str, Any]] | None,
+    clamp: tuple[RunData, int, Mapping[str, Path]] | None,
+) -> str:
+    doc_dir = doc.parent
+    variants = [v for v in REPORTED_VARIANTS if any(run.variant == v for run in runs)]
+    phases = sorted({phase.index for run in runs for phase in run.protocol})
+
+    def finals(variant: str, phase: int) -> list[float]:
+        return [
+            float(np.mean(run.success[phase][-1000:]))
+            for run in runs
+            if run.variant == variant and run.complete(phase)
+        ]
+
+    def speed_values(variant: str, phase: int, key: str) -> list[float]:
+        return [row[key] for row in speed if row["variant"] == variant and row["phase"] == phase]
+
+    lines: list[str] = []
+    add = lines.append
+    add("# Reproduction of the paper's results\n")
+    add(
+        "Generated by `python examples/paper_results.py` from the runs in `results/protocol/` "
+        f"(commit {_git_commit()} of the generator, {time.strftime('%Y-%m-%d', time.gmtime())}). "
+        "Every number and figure below comes from those files; rerun the command on a clean clone to "
+        "regenerate them. Each run is one agent at the paper's settings (the `ReMASTER` defaults, "
+        "`docs/experiments.md`) through the consecutive relearning protocol: phase 1 RGB 12,000 "
+        "episodes, phase 2 GBR 3,000, phase 3 BGR 3,000. An episode is a success when the sequence is "
+        "completed within 50 steps (the paper's footnote).\n"
+    )
+    count_rows = []
+    for variant in variants:
+        count_rows.append(
+            [label(variant)]
+            + [sum(1 for run in runs if run.variant == variant and run.complete(p)) for p in phases]
+            + [", ".join(str(run.seed) for run in runs if run.variant == variant)]
+        )
+    add("**Runs**: the number of seeds that finished each phase (the paper had 20 per variant), and the seeds "
+        "run so far (finished or not):\n")
+    add(markdown_table(["variant"] + [f"phase {p}" for p in phases] + ["seeds"], count_rows))
+
+    # -- targets
+    add("## The paper's claims against ours\n")
+    target_rows = []
+    phase1 = mean_sem(finals("remaster", 1))
+    target_rows.append(
+        [
+            "Phase 1: success over the last 1,000 episodes",
+            "above 0.95 (Fig. 2b)",
+            fmt(*phase1),
+            "yes" if phase1[2] and phase1[0] >= 0.95 else "no",
+        ]
+    )
+    if consistency_table:
+        high = [r for r in consistency_table if r["variant"] == "ReMASTER" and r["level"] == "high" and r["phase"] == "RGB"]
+        low = [r for r in consistency_table if r["variant"] == "ReMASTER" and r["level"] == "low" and r["phase"] == "RGB"]
+        if high and low:
+            target_rows.append(
+                [
+                    "Phase 1 consistency: high level above low level",
+                    "0.95 ± 0.02 against 0.81 ± 0.04 (Table 1)",
+                    f"{consistency.format_mean_std(high[0]['mean'], high[0]['std'])} against "
+                    f"{consistency.format_mean_std(low[0]['mean'], low[0]['std'])} (n={high[0]['n_agents']})",
+                    "yes" if high[0]["mean"] > low[0]["mean"] else "no",
+                ]
+            )
+    for phase in (2, 3):
+        ours = mean_sem(finals("remaster", phase))
+        others = {v: mean_sem(finals(v, phase)) for v in ("remaster-det", "lstm") if v in variants}
+        if ours[2] == 0 or not any(o[2] for o in others.values()):
+            target_rows.append(
+                [f"Phase {phase}: ReMASTER at or above ReMASTER-det. and LSTM", "Fig. 4c-d", "not run yet", "-"]
+            )
+            continue
+        met = all(ours[0] >= o[0] for o in others.values() if o[2])
+        target_rows.append(
+            [
+                f"Phase {phase}: ReMASTER at or above ReMASTER-det. and LSTM (last 1,000 episodes)",
+                "ReMASTER > ReMASTER-det. > LSTM (Fig. 4c-d)",
+                "; ".join([f"ReMASTER {fmt(*ours)}"] + [f"{label(v)} {fmt(*o)}" for v, o in others.items()]),
+                "yes" if met else "no",
+            ]
+        )
+    first = mean_sem(speed_values("remaster", 1, "early_success"))
+    for phase in (2, 3):
+        relearn = mean_sem(speed_values("remaster", phase, "early_success"))
+        if relearn[2] == 0:
+            continue
+        target_rows.append(
+            [
+                f"Phase {phase} relearned faster than phase 1 from scratch (mean success over the first "
+                f"{EARLY_EPISODES:,} episodes)",
+                "much better sample efficiency (Fig. 4b-d)",
+                f"phase {phase} {fmt(*relearn)} vs phase 1 {fmt(*first)}",
+                "yes" if relearn[0] > first[0] else "no",
+            ]
+        )
+    add(markdown_table(["claim", "paper", "ours (mean ± S.E.M., n seeds)", "reproduced"], target_rows))
+
+    # -- curves and tables
+    add("## Success rate\n")
+    add(f"![success-rate curves]({relative(plots['png'], doc_dir)})\n")
+    add(
+        "Moving 100-episode success rate, mean ± S.E.M. over seeds, one panel per phase (the paper's "
+        "Fig. 2b and 4b-d; only phases a run finished are drawn). PDF: "
+        f"[{relative(plots['pdf'], doc_dir)}]({relative(plots['pdf'], doc_dir)}).\n"
+    )
+    add(plots["table_md"].read_text() + "\n")
+    add(
+        f"How fast each phase is learned: episodes until the 100-episode success rate first reaches "
+        f"{LEARNED_AT} (a run that never does is left out and counted), and the mean success over the "
+        f"first {EARLY_EPISODES:,} episodes of the phase. Mean ± S.E.M. over seeds.\n"
+    )
+    speed_rows = []
+    for variant in variants:
+        for phase in phases:
+            to_learn = speed_values(variant, phase, "episodes_to_learned")
+            if not to_learn:
+                continue
+            never = sum(1 for v in to_learn if not np.isfinite(v))
+            speed_rows.append(
+                [
+                    label(variant),
+                    phase,
+                    fmt(*mean_sem(to_learn), digits=0) + (f", {never} never" if never else ""),
+                    fmt(*mean_sem(speed_values(variant, phase, "early_success"))),
+                ]
+            )
+    add(
+        markdown_table(
+            ["variant", "phase", f"episodes to {LEARNED_AT} success", f"success, first {EARLY_EPISODES:,} episodes"],
+            speed_rows,
+        )
+    )
+    add("\nEvery run and phase (wall time: first to last episode end, with two runs sharing the machine's 2 cores):\n")
+    add(
+        markdown_table(
+            ["variant", "seed", "phase", "episodes", "env steps", "minutes", "success last 1,000", "last 100"],
+            [
+                [label(r["variant"]), r["seed"], r["phase"], r["episodes"], f"{r['env_steps']:,}", r["minutes"],
+                 r["final_success_last_1000"], r["final_success_last_100"]]
+                for r in times
+            ],
+        )
+    )
+
+    # -- consistency
+    add("\n## Consistency of sub-goal representation (Table 1)\n")
+    if consistency_table is None:
+        add("Not computed in this generation (`--skip-analyses`).\n")
+    else:
+        add(
+            "For the model at the end of every finished phase, "
+            f"{consistency_table[0]['episodes_recorded'] if consistency_table else ''} evaluation episodes are "
+            "recorded on that phase's sequence (the model's own end-of-phase action and neuronal noise); "
+            "the successful ones are time-normalised to 30 steps (reaches at 10, 20, 30) and the cosine "
+            "similarity of each neuron's profile is averaged over episode pairs and neurons "
+            "(`docs/analysis.md`). The paper used the last 1,000 training episodes of each phase; on the "
+            "agent of `docs/analysis_run` both give the same values (0.96 / 0.82 training, 0.96 / 0.83 "
+            "evaluation). Mean ± std over agents [n agents], the paper's Table 1 in brackets:\n"
+        )
+        add(consistency.table_markdown(consistency_table).split("\n", 2)[2])
+        add(
+            f"Per agent: [{relative(out / 'consistency_per_agent.csv', doc_dir)}]"
+            f"({relative(out / 'consistency_per_agent.csv', doc_dir)}).\n"
+        )
+
+    # -- clamping
+    add("## Clamping the high-level state (Figure 5)\n")
+    if clamp is None:
+        add("Not computed in this generation.\n")
+    else:
+        run, phase, folders = clamp
+        sequence = run.protocol.phase(phase).sequence
+        add(
+            f"Agent: {label(run.variant)} seed {run.seed} at the end of phase {phase} ({sequence}). As the "
+            "paper, the high level's (c, u) is averaged at the middle step of each sub-goal segment (start to "
+            "first target, first to second, second to third) over successful recorded episodes, then held at "
+            "that value at every step of new episodes from the same start scenes. Fractions of the episodes: "
+            "the first target touched, and the target the robot spent most steps within 1.0 of (robust to "
+            "passing through another target on the way):\n"
+        )
+        clamp_rows = []
+        for level, folder in folders.items():
+            with open(folder / "clamp_summary.csv", newline="") as file:
+                for row in csv.DictReader(file):
+                    clamp_rows.append(
+                        [
+                            level,
+                            row["condition"],
+                            row["n_episodes"],
+                            f"{float(row['fraction_first_is_target']):.2f}",
+                            f"{float(row['fraction_first_R']):.2f}",
+                            f"{float(row['fraction_first_G']):.2f}",
+                            f"{float(row['fraction_first_B']):.2f}",
+                            f"{float(row['fraction_first_none']):.2f}",
+                            f"{float(row['fraction_dwell_is_target']):.2f}",
+                        ]
+                    )
+        add(
+            markdown_table(
+                ["clamped level", "condition", "episodes", "first = clamp's sub-goal", "first R", "first G",
+                 "first B", "none", "most time near the clamp's sub-goal"],
+                clamp_rows,
+            )
+        )
+        add(f"\n![high level clamped]({relative(folders['high'] / 'clamp_trajectories.png', doc_dir)})\n")
+        add(
+            f"Clamping the low level instead: [{relative(folders['low'] / 'clamp_trajectories.png', doc_dir)}]"
+            f"({relative(folders['low'] / 'clamp_trajectories.png', doc_dir)}).\n"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", default=str(REPO / "results" / "protocol"), help="runs directory")
+    parser.add_argument("--out", default=str(REPO / "docs" / "results"), help="figures and tables")
+    parser.add_argument("--doc", default=str(REPO / "docs" / "results.md"), help="the generated page")
+    parser.add_argument("--discussion", default=str(REPO / "docs" / "results_discussion.md"),
+                        help="hand-written discussion appended to the page (skipped if missing)")
+    parser.add_argument("--consistency-episodes", type=int, default=100, help="episodes recorded per model")
+    parser.add_argument("--clamp-episodes", type=int, default=100, help="start scenes per clamp condition")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the recorded scenes and noise")
+    parser.add_argument("--skip-analyses", action="store_true", help="no consistency or clamping (fast)")
+    args = parser.parse_args(argv)
+    results, out, doc = Path(args.results), Path(args.out), Path(args.doc)
+    out.mkdir(parents=True, exist_ok=True)
+
+    runs = [run for run in load_runs(results) if run.variant in REPORTED_VARIANTS]
+    if not runs:
+        raise SystemExit(f"no runs of {', '.join(REPORTED_VARIANTS)} under {results}")
+    plots = plot_results(results, variants=sorted({r.variant for r in runs}), output=out / "success_rate",
+                         complete_only=True)
+    speed = learning_speed_rows(runs)
+    write_csv(out / "learning_speed.csv", speed)
+    times = run_time_rows(runs)
+    write_csv(out / "runs.csv", times)
+
+    consistency_table = clamp = None
+    if not args.skip_analyses:
+        per_agent = consistency_rows(runs, args.consistency_episodes, args.seed)
+        write_csv(out / "consistency_per_agent.csv", per_agent)
+        consistency_table = consistency.build_table(per_agent)
+        for row in consistency_table:
+            row["episodes_recorded"] = args.consistency_episodes
+        write_csv(out / "consistency_table.csv", consistency_table)
+        chosen = clamp_agent(runs)
+        if chosen is not None:
+            run, phase = chosen
+            try:
+                clamp = (run, phase, run_clamps(run, phase, out, 200, args.clamp_episodes))
+            except SystemExit as error:  # e.g. no successful episode to take the clamp states from
+                print(f"no clamping: {error}", file=sys.stderr)
+
+    page = build_page(runs, out, doc, plots, speed, times, consistency_table, clamp)
+    discussion = Path(args.discussion)
+    if discussion.exists():
+        page += "\n" + discussion.read_text()
+    doc.write_text(page)
+    print(f"wrote {doc} and {out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""The regeneration command of docs/results.md (examples/paper_results.py)."""
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_remaster.experiments import make_protocol, run_experiment
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = {
+    "policy.level_sizes": [8, 4],
+    "lstm:policy.level_sizes": [8],
+    "buffer_size": 3000,
+    "learning_starts": 24,
+    "batch_size": 4,
+    "sequence_length": 8,
+    "env.max_episode_steps": 24,
+}
+
+
+@pytest.fixture(scope="module")
+def paper_results():
+    spec = importlib.util.spec_from_file_location("paper_results", REPO / "examples" / "paper_results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_episodes_to_learn(paper_results):
+    success = np.r_[np.zeros(150), np.ones(200)]
+    # the 100-episode rate first reaches 0.8 when 80 of the last 100 are successes: episode 230
+    assert paper_results.episodes_to_learn(success) == 230
+    assert math.isnan(paper_results.episodes_to_learn(np.zeros(500)))
+    assert math.isnan(paper_results.episodes_to_learn(np.ones(50)))  # no full window yet
+
+
+def test_the_page_is_generated_from_runs(tmp_path, paper_results):
+    protocol = make_protocol([3, 3, 3], decay_episodes=[30, 10, 10])
+    for variant, seed in (("remaster", 0), ("remaster", 1), ("lstm", 0)):
+        assert run_experiment(variant, seed, tmp_path / "runs", protocol=protocol, overrides=TINY).status == "finished"
+    doc = tmp_path / "results.md"
+    discussion = tmp_path / "discussion.md"
+    discussion.write_text("## Discussion\n\nHand-written.\n")
+    code = paper_results.main(
+        [
+            "--results", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--doc", str(doc),
+            "--discussion", str(discussion), "--consistency-episodes", "4", "--clamp-episodes", "2",
+        ]
+    )
+    assert code == 0
+    page = doc.read_text()
+    for heading in ("## The paper's claims against ours", "## Success rate", "Table 1", "## Discussion"):
+        assert heading in page
+    assert "| ReMASTER | 2 | 2 | 2 | 0, 1 |" in page  # two seeds finished every phase
+    for name in ("success_rate.png", "success_rate_final.md", "learning_speed.csv", "runs.csv",
+                 "consistency_per_agent.csv"):
+        assert (tmp_path / "out" / name).exists(), name
+    rows = (tmp_path / "out" / "consistency_per_agent.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 * (2 * 2 + 1)  # 3 phases x (2 ReMASTER agents x 2 levels + 1 LSTM level)
+    # Every figure the page links exists
+    for link in [part.split(")")[0] for part in page.split("](")[1:]]:
+        assert (doc.parent / link).exists(), link
+
+
+def test_the_committed_results_regenerate(tmp_path, paper_results):
+    """The curves and success tables from the runs in the repository (the analyses are slower)."""
+    results = REPO / "results" / "protocol"
+    if not any(results.rglob("episodes.csv")):
+        pytest.skip("no runs committed")
+    doc = tmp_path / "results.md"
+    assert paper_results.main(["--results", str(results), "--out", str(tmp_path / "out"), "--doc", str(doc),
+                               "--skip-analyses"]) == 0
+    assert "| ReMASTER |" in doc.read_text()
