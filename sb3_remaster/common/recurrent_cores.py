@@ -102,6 +102,7 @@ class MTSRNN(RecurrentCore):
         self.timescales = timescales
         self.noise_std = noise_std
         self.state_sizes = tuple(size for size in level_sizes for _ in ("c", "u"))
+        self._leaks = tuple(1.0 / tau for tau in timescales)
 
         n_levels = len(level_sizes)
         self.input_weight = nn.Parameter(th.empty(input_dim, level_sizes[0]))
@@ -158,19 +159,22 @@ class MTSRNN(RecurrentCore):
         for level, (clamp_c, clamp_u) in clamp.items():
             c[level] = clamp_c.expand(batch_size, -1)
             u[level] = clamp_u.expand(batch_size, -1)
-        leak = [1.0 / tau for tau in self.timescales]
-        # Input projection of the whole window in one product: (seq_len, batch, size_1)
-        input_drive = th.addmm(self.biases[0], x.reshape(seq_len * batch_size, -1), self.input_weight)
-        input_drive = input_drive.view(seq_len, batch_size, -1)
-        if noise is None and not deterministic:
-            noise = self.draw_noise(seq_len, batch_size, x.device)
-        scaled_noise: list[th.Tensor | None] = []
-        for level in range(n_levels):
-            std = 0.0 if deterministic else self.noise_std[level] * self.noise_multiplier
-            draw = None if noise is None else noise[level]
-            scaled_noise.append(None if std == 0.0 or draw is None else draw * std)
-
         recurrent, bottom_up, top_down, biases = self._parameter_lists
+        # Input projection of the whole window in one product: (seq_len, batch, size_1)
+        input_drive = th.addmm(biases[0], x.reshape(seq_len * batch_size, -1), self.input_weight)
+        input_drive = input_drive.view(seq_len, batch_size, -1)
+        # Scaled noise per level, (seq_len, batch, size_l), or None where the level has none
+        scaled_noise: list[th.Tensor | None] = [None] * n_levels
+        for level, std in enumerate(self.noise_std):
+            std = 0.0 if deterministic else std * self.noise_multiplier
+            if std == 0.0:
+                continue
+            if noise is None:  # drawn here: scale in place
+                draw = th.randn(seq_len, batch_size, self.level_sizes[level], device=x.device)
+                scaled_noise[level] = draw.mul_(std)
+            elif noise[level] is not None:
+                scaled_noise[level] = noise[level] * std
+
         outputs: list[list[th.Tensor]] = [[] for _ in range(n_levels)]
         for t in range(seq_len):
             for level in range(n_levels):
@@ -183,11 +187,13 @@ class MTSRNN(RecurrentCore):
                     drive = th.addmm(drive, c[level - 1], bottom_up[level - 1])
                 if level < n_levels - 1:  # top-down: the level above, still at the previous step
                     drive = th.addmm(drive, c[level + 1], top_down[level])
-                u[level] = th.lerp(u[level], drive, leak[level])
+                u[level] = th.lerp(u[level], drive, self._leaks[level])
                 level_noise = scaled_noise[level]
                 c[level] = th.tanh(u[level] if level_noise is None else u[level] + level_noise[t])
                 outputs[level].append(c[level])
         new_state = tuple(tensor for level in range(n_levels) for tensor in (c[level], u[level]))
+        if seq_len == 1:  # acting: a view instead of a copy
+            return tuple(level_outputs[0].unsqueeze(0) for level_outputs in outputs), new_state
         return tuple(th.stack(level_outputs) for level_outputs in outputs), new_state
 
 
@@ -212,7 +218,7 @@ class MTSRNN(RecurrentCore):
         seq_len, batch_size = x.shape[:2]
         n_losses = output_grads[0].shape[0]
         n_levels = self.n_levels
-        leak = [1.0 / tau for tau in self.timescales]
+        leak = self._leaks
         sizes = self.level_sizes
         # Everything below is (seq_len, K * batch, size): the K losses side by side in the batch
         stacked = n_losses * batch_size

@@ -9,6 +9,7 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
+from torch.nn import functional as F
 
 from sb3_remaster.common.optim import RMSpropTF
 from sb3_remaster.common.recurrent_cores import LSTMCore, MTSRNN, RecurrentCore
@@ -296,13 +297,15 @@ class ReMASTERPolicy(BasePolicy):
         :param episode_starts: (n_envs,) True where ``observation`` is the first of an episode.
         :return: Action means (n_envs, action_dim) in [-1, 1] (float64) and the new state.
         """
+        head = self.action_head
+        device = head.weight.device  # cheaper than BasePolicy.device, which walks the modules
         with th.inference_mode():
-            x = th.as_tensor(observation, device=self.device).reshape(1, observation.shape[0], -1).float()
+            x = th.as_tensor(observation, device=device).reshape(1, observation.shape[0], -1).float()
             if episode_starts.any():
-                keep = th.as_tensor(~episode_starts, dtype=th.float32, device=self.device).unsqueeze(-1)
+                keep = th.as_tensor(~episode_starts, dtype=th.float32, device=device).unsqueeze(-1)
                 state = tuple(tensor * keep for tensor in state)
             level_outputs, new_state = self.core(x, state)
-            means = th.tanh(self.action_head(level_outputs[0][0]))
+            means = th.tanh(F.linear(level_outputs[0][0], head.weight, head.bias))
         return means.cpu().numpy().astype(np.float64), new_state
 
     def _predict(  # type: ignore[override]
