@@ -90,20 +90,17 @@ def draw_trajectory(
         ax.set_ylim(-0.5, FIELD_SIZE + 0.5)
 
 
-def target_legend_handles(sequence: str) -> list[Any]:
+def target_legend_handles(
+    sequence: str, label: str = "{name} target ({position})", start_label: str = "start", size: float = 8
+) -> list[Any]:
+    """Legend markers of the sequence's targets (``label`` formats ``name`` and 1-based ``position``)
+    and of the episode start."""
     handles = [
-        Line2D(
-            [],
-            [],
-            marker="o",
-            ls="",
-            color=TARGET_COLOURS[c],
-            ms=8,
-            label=f"{TARGET_NAMES[c]} target ({sequence.index(c) + 1})",
-        )
-        for c in sequence
+        Line2D([], [], marker="o", ls="", color=TARGET_COLOURS[c], ms=size,
+               label=label.format(name=TARGET_NAMES[c], position=k + 1))
+        for k, c in enumerate(sequence)
     ]
-    handles.append(Line2D([], [], marker="s", ls="", color="black", ms=6, label="start"))
+    handles.append(Line2D([], [], marker="s", ls="", color="black", ms=size - 2, label=start_label))
     return handles
 
 
@@ -278,24 +275,11 @@ def plot_pca(recording: EpisodeRecording, path: str, title: str = "") -> tuple[s
         ax.set_ylabel(f"PC2 ({100 * ratio[1]:.0f}% of variance)")
         name = recording.level_name(level)
         ax.set_title(f"{name} level" if n_levels > 1 else "LSTM output h")
-    handles = [
-        Line2D(
-            [],
-            [],
-            marker="o",
-            ls="",
-            color=TARGET_COLOURS[c],
-            ms=7,
-            label=f"approaching {TARGET_NAMES[c]} ({k + 1})",
-        )
-        for k, c in enumerate(seq)
-    ]
-    handles.append(
-        Line2D(
-            [], [], marker="o", ls="", color=shade(TARGET_COLOURS[seq[0]], 0.25), ms=7, label="paler: farther"
-        )
+    handles = target_legend_handles(seq, label="approaching {name} ({position})", start_label="episode start", size=7)
+    handles.insert(
+        len(seq),
+        Line2D([], [], marker="o", ls="", color=shade(TARGET_COLOURS[seq[0]], 0.25), ms=7, label="paler: farther"),
     )
-    handles.append(Line2D([], [], marker="s", ls="", color="black", ms=5, label="episode start"))
     handles.append(Line2D([], [], color="black", lw=0.8, label="one episode"))
     axes[0, n_levels - 1].legend(handles=handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     _title(

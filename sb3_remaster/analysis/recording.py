@@ -127,26 +127,32 @@ class EpisodeRecording:
             int(self.episode_offsets[episode]) + episode, int(self.episode_offsets[episode + 1]) + episode + 1
         )
 
-    def episode(self, episode: int) -> dict[str, Any]:
-        """All arrays of one episode, as a dict."""
-        s, p = self.steps(episode), self.position_steps(episode)
+    def _take(self, steps: Any, positions: Any, episodes: Any) -> dict[str, Any]:
+        """Every per-step, per-position and per-episode array at the given indices (or slices)."""
         return dict(
-            c=[c[s] for c in self.c],
-            u=[u[s] for u in self.u],
-            actions=self.actions[s],
-            means=self.means[s],
-            values=self.values[s],
-            rewards=self.rewards[s],
-            observations=self.observations[s],
-            positions=self.positions[p],
-            headings=self.headings[p],
-            targets=self.targets[episode],
-            reach_steps=self.reach_steps[episode],
-            success=bool(self.success[episode]),
-            terminated=bool(self.terminated[episode]),
-            episode_index=int(self.episode_index[episode]),
-            scene_seed=int(self.scene_seed[episode]),
+            c=[c[steps] for c in self.c],
+            u=[u[steps] for u in self.u],
+            actions=self.actions[steps],
+            means=self.means[steps],
+            values=self.values[steps],
+            rewards=self.rewards[steps],
+            observations=self.observations[steps],
+            positions=self.positions[positions],
+            headings=self.headings[positions],
+            targets=self.targets[episodes],
+            reach_steps=self.reach_steps[episodes],
+            success=self.success[episodes],
+            terminated=self.terminated[episodes],
+            episode_index=self.episode_index[episodes],
+            scene_seed=self.scene_seed[episodes],
         )
+
+    def episode(self, episode: int) -> dict[str, Any]:
+        """All arrays of one episode, as a dict (its flags and numbers as Python scalars)."""
+        fields = self._take(self.steps(episode), self.position_steps(episode), episode)
+        for key, kind in (("success", bool), ("terminated", bool), ("episode_index", int), ("scene_seed", int)):
+            fields[key] = kind(fields[key])
+        return fields
 
     # ----- derived per-step quantities ---------------------------------------------------------
     def subgoal_index(self, episode: int) -> np.ndarray:
@@ -179,25 +185,7 @@ class EpisodeRecording:
         offsets = np.concatenate([[0], np.cumsum([len(i) for i in step_idx], dtype=np.int64)]).astype(
             np.int64
         )
-        return EpisodeRecording(
-            meta=dict(self.meta),
-            episode_offsets=offsets,
-            c=[c[steps] for c in self.c],
-            u=[u[steps] for u in self.u],
-            actions=self.actions[steps],
-            means=self.means[steps],
-            values=self.values[steps],
-            rewards=self.rewards[steps],
-            observations=self.observations[steps],
-            positions=self.positions[pos],
-            headings=self.headings[pos],
-            targets=self.targets[episodes],
-            reach_steps=self.reach_steps[episodes],
-            success=self.success[episodes],
-            terminated=self.terminated[episodes],
-            episode_index=self.episode_index[episodes],
-            scene_seed=self.scene_seed[episodes],
-        )
+        return EpisodeRecording(meta=dict(self.meta), episode_offsets=offsets, **self._take(steps, pos, episodes))
 
     def select(
         self, which: str = "successful", last: int | None = None, every: int | None = None
