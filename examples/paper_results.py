@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import os
 import subprocess
@@ -85,6 +86,11 @@ def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
         writer = csv.DictWriter(file, fieldnames=list(rows[0]) if rows else [])
         writer.writeheader()
         writer.writerows(rows)
+
+
+def env_kwargs_of(run: RunData) -> dict[str, Any]:
+    """The env arguments the run trained with (``--set env.NAME=...``), without the sequence."""
+    return dict(json.loads((run.run_dir / "config.json").read_text()).get("env_kwargs") or {})
 
 
 def relative(path: Path, start: Path) -> str:
@@ -159,7 +165,7 @@ def consistency_rows(runs: Sequence[RunData], episodes: int, seed: int) -> list[
             model = ReMASTER.load(model_path, device="cpu")
             recording = record_episodes(
                 model,
-                {"sequence": sequence},
+                {**env_kwargs_of(run), "sequence": sequence},
                 episodes,
                 seed=seed,
                 meta={"phase": sequence, "agent": f"{run.variant}/seed_{run.seed}"},
@@ -209,6 +215,8 @@ def run_clamps(run: RunData, phase: int, out: Path, record_episodes_n: int, scen
                 level,
                 "--sequence",
                 sequence,
+                "--env-kwargs",
+                json.dumps(env_kwargs_of(run)),
                 "--record-episodes",
                 str(record_episodes_n),
                 "--select",
