@@ -478,9 +478,86 @@ def test_a_finished_first_phase_extends_into_the_full_protocol(tmp_path):
     lines = (run_dir / "episodes.csv").read_text().splitlines()
     assert lines[: len(phase1_lines)] == phase1_lines and len(lines) == 1 + 9
     config = json.loads((run_dir / "config.json").read_text())
-    assert len(config["protocol"]["phases"]) == 3 and len(config["extended_from"][0]["phases"]) == 1
+    assert len(config["protocol"]["phases"]) == 3 and len(config["extended_from"][0]["protocol"]["phases"]) == 1
     assert (run_dir / "done.json").exists() and not (run_dir / "checkpoint").exists()
     assert run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY).status == "skipped"
     # Fewer phases than the run has, or other phases, are still refused
     with pytest.raises(ValueError, match="other settings"):
         run_experiment("remaster", 0, tmp_path, protocol=phase1_only, overrides=TINY)
+
+
+PHASE1_ONLY = make_protocol([3], sequences=["RGB"], decay_episodes=[30])
+
+
+def _finished_phase1(tmp_path):
+    result = run_experiment("remaster", 0, tmp_path, protocol=PHASE1_ONLY, overrides=TINY)
+    assert result.status == "finished"
+    return result.run_dir
+
+
+@pytest.mark.parametrize("killed_before", ["config.json", "done.json removal"])
+def test_an_extension_killed_half_way_completes_on_rerun(tmp_path, monkeypatch, killed_before):
+    import sb3_remaster.experiments.runner as runner
+
+    run_dir = _finished_phase1(tmp_path)
+
+    class Killed(Exception):
+        pass
+
+    with monkeypatch.context() as patch:
+        if killed_before == "config.json":
+            real_write = runner.write_json_atomic
+
+            def write(path, data):
+                if path.name == "config.json":
+                    raise Killed
+                real_write(path, data)
+
+            patch.setattr(runner, "write_json_atomic", write)
+        else:
+            real_unlink = Path.unlink
+
+            def unlink(self, *args, **kwargs):
+                if self.name == "done.json":
+                    raise Killed
+                real_unlink(self, *args, **kwargs)
+
+            patch.setattr(Path, "unlink", unlink)
+        with pytest.raises(Killed):
+            run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY)
+    assert (run_dir / "done.json").exists() and (run_dir / "checkpoint" / "state.json").exists()
+    if killed_before == "config.json":  # nothing changed yet for the short protocol
+        assert run_experiment("remaster", 0, tmp_path, protocol=PHASE1_ONLY, overrides=TINY).status == "skipped"
+    else:  # the run is already the long one
+        with pytest.raises(ValueError, match="other settings"):
+            run_experiment("remaster", 0, tmp_path, protocol=PHASE1_ONLY, overrides=TINY)
+    assert run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
+    log = read_episode_log(run_dir / "episodes.csv")
+    assert list(log["phase"]) == [1] * 3 + [2] * 3 + [3] * 3
+    config = json.loads((run_dir / "config.json").read_text())
+    assert len(config["extended_from"]) == 1 and config["extended_from"][0]["done"]["episodes"] == 3
+
+
+def test_a_sweep_extends_finished_runs_and_control_runs_cannot_be_extended(tmp_path):
+    run_dir = _finished_phase1(tmp_path)
+    result = run_sweep(["remaster"], [0], tmp_path, protocol=TINY_PROTOCOL, overrides=TINY, workers=1, show_progress=False)
+    assert result.finished == ["remaster seed 0"], result
+    assert len(read_episode_log(run_dir / "episodes.csv")["phase"]) == 9
+    control = make_protocol([3, 3, 3], decay_episodes=[30, 10, 10])
+    assert run_experiment("control", 0, tmp_path, protocol=control, overrides=TINY).status == "finished"
+    longer = make_protocol([3, 3, 3, 3], sequences=["RGB", "GBR", "BGR", "RGB"], decay_episodes=[30, 10, 10, 10])
+    with pytest.raises(ValueError, match="only runs of every phase can be extended"):
+        run_experiment("control", 0, tmp_path, protocol=longer, overrides=TINY)
+    assert json.loads((tmp_path / "control" / "seed_0" / "progress.json").read_text())["status"] == "done"
+
+
+def test_a_checkpoint_folder_left_by_a_kill_does_not_block_the_next(tmp_path):
+    from sb3_remaster.experiments.runner import Checkpoints
+
+    run_dir = _finished_phase1(tmp_path)
+    model = ReMASTER.load(run_dir / "model_phase1.zip")
+    root = tmp_path / "ckpts"
+    (root / "ckpt-000001").mkdir(parents=True)  # renamed into place, then killed before state.json
+    (root / "ckpt-000001" / "model.zip").write_text("partial")
+    state = Checkpoints(root).save(model, {"phase": 1}, with_buffer=False)
+    assert state["dir"] == "ckpt-000001" and ReMASTER.load(root / "ckpt-000001" / "model.zip") is not None

@@ -186,12 +186,15 @@ def run_dir_for(out: str | os.PathLike[str], variant: str | Variant, seed: int) 
     return Path(out) / get_variant(variant).name / f"seed_{int(seed)}"
 
 
+def _phases(config: Mapping[str, Any] | None) -> list[Any]:
+    return _plain((config or {}).get("protocol") or {}).get("phases", [])
+
+
 def _extends_protocol(stored: Mapping[str, Any], config: Mapping[str, Any]) -> bool:
     """Whether ``config`` only adds phases after the stored run's, all else equal."""
     if any(_plain(stored.get(key)) != _plain(config.get(key)) for key in COMPARED_CONFIG_KEYS if key != "protocol"):
         return False
-    stored_phases = _plain(stored.get("protocol", {})).get("phases", [])
-    new_phases = _plain(config.get("protocol", {})).get("phases", [])
+    stored_phases, new_phases = _phases(stored), _phases(config)
     return len(stored_phases) < len(new_phases) and new_phases[: len(stored_phases)] == stored_phases
 
 
@@ -199,7 +202,7 @@ def check_run_dir(run_dir: Path, config: Mapping[str, Any]) -> str:
     """
     ``"new"``, ``"resume"``, ``"done"`` or ``"extend"`` for a run directory and the config of a
     (re)start. ``"extend"``: the directory holds the same run with fewer phases (say phase 1 of the
-    protocol), which continues into the added ones.
+    protocol), which continues into the added ones (also when such an extension was cut short).
 
     :raises ValueError: if the directory holds a run with another config.
     """
@@ -218,7 +221,13 @@ def check_run_dir(run_dir: Path, config: Mapping[str, Any]) -> str:
             f"{run_dir} holds a run with other settings ({details}). Use another --out, or delete the "
             "directory to start over."
         )
-    return "done" if (run_dir / DONE_FILE).exists() else "resume"
+    done = read_json(run_dir / DONE_FILE)
+    if done is None:
+        return "resume"
+    # done.json of the shorter protocol of an extension that was killed before removing it
+    if "protocol" in done and _extends_protocol({**stored, "protocol": done["protocol"]}, config):
+        return "extend"
+    return "done"
 
 
 # ----- files -----------------------------------------------------------------------------------------
@@ -315,6 +324,8 @@ class Checkpoints:
         model.save(tmp / "model.zip")
         if with_buffer:
             model.save_replay_buffer(tmp / "replay_buffer.pkl")
+        # A kill after the rename but before state.json leaves this folder behind: replace it
+        shutil.rmtree(self.root / name, ignore_errors=True)
         os.replace(tmp, self.root / name)
         full_state = {
             **state,
@@ -653,6 +664,7 @@ class _Run:
             {
                 "variant": self.variant.name,
                 "seed": self.seed,
+                "protocol": self.protocol.to_dict(),
                 "episodes": len(log["phase"]),
                 "timesteps": int(model.num_timesteps),
                 "final_success_last_1000": final,
@@ -716,28 +728,36 @@ def _extend_run(run_dir: Path, config: Mapping[str, Any], device: str) -> None:
     """
     Turn a run of the first phases of ``config``'s protocol into a run of all of them. A finished
     run gets a checkpoint at the boundary to the first added phase, made from its last phase's model
-    (with the optimiser state; the buffer is emptied at a phase start anyway). Each step can be
-    repeated after a kill: the checkpoint first, then ``done.json`` goes, then the new config.
+    (with the optimiser state; the buffer is emptied at a phase start anyway). The steps go in an
+    order that a rerun after a kill at any point completes: the checkpoint, the new config (the old
+    protocol and ``done.json`` kept under ``extended_from``), then ``done.json`` goes.
     """
     stored = json.loads((run_dir / CONFIG_FILE).read_text())
-    if (run_dir / DONE_FILE).exists():
-        done_phases = stored["protocol"]["phases"]
-        next_phase = config["protocol"]["phases"][len(done_phases)]
+    done = read_json(run_dir / DONE_FILE)
+    if done is not None and "protocol" not in done:  # written by an older version: say what it finished
+        done = {**done, "protocol": stored["protocol"]}
+        write_json_atomic(run_dir / DONE_FILE, done)
+    extended_from = list(stored.get("extended_from", []))
+    if _extends_protocol(stored, config):
+        extended_from.append(
+            {"protocol": stored["protocol"], "sb3_remaster_version": stored.get("sb3_remaster_version"), "done": done}
+        )
+    if done is not None:
+        done_phases = _phases(done)
+        next_phase = _phases(config)[len(done_phases)]
         model = ReMASTER.load(run_dir / f"model_phase{done_phases[-1]['index']}.zip", device=device)
-        rows = len(read_episode_log(run_dir / CSV_FILE)["phase"])
         state = {
             "phase": next_phase["index"],
             "phase_started": False,
             "phase_episodes": 0,
-            "csv_rows": rows,
+            "csv_rows": int(done["episodes"]),
             "num_timesteps": model.num_timesteps,
         }
         Checkpoints(run_dir / CHECKPOINT_DIR).save(model, state, with_buffer=False)
-        (run_dir / DONE_FILE).unlink()
-    extended_from = [*stored.get("extended_from", []), stored["protocol"]]
     write_json_atomic(
         run_dir / CONFIG_FILE, {**config, "created": stored.get("created"), "extended_from": extended_from}
     )
+    (run_dir / DONE_FILE).unlink(missing_ok=True)
 
 
 def check_plan(variant: Variant, protocol: Protocol, settings: Settings) -> None:
@@ -808,10 +828,19 @@ def run_experiment(
     if status == "done":
         done = read_json(run_dir / DONE_FILE) or {}
         return RunResult("skipped", run_dir, int(done.get("episodes", 0)), int(done.get("timesteps", 0)), 0.0)
+    if status == "extend" and variant.phases is not None:
+        raise ValueError(
+            f"variant {variant.name!r} runs only phases {variant.phases}; only runs of every phase can be "
+            "extended with more phases"
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     if torch_threads is not None:
         th.set_num_threads(torch_threads)
     with _lock(run_dir):
+        status = check_run_dir(run_dir, config)  # again: another process may have got here first
+        if status == "done":
+            done = read_json(run_dir / DONE_FILE) or {}
+            return RunResult("skipped", run_dir, int(done.get("episodes", 0)), int(done.get("timesteps", 0)), 0.0)
         if status == "extend":
             _extend_run(run_dir, config, device)
         if not (run_dir / CONFIG_FILE).exists():

@@ -193,8 +193,9 @@ def make_jobs(
     overrides: Mapping[str, Any] | None = None,
     device: str = "cpu",
     checkpoint_minutes: float = 5.0,
-) -> list[Job]:
-    """The sweep's jobs, variant-major; checks every run directory's settings first."""
+) -> list[tuple[Job, str]]:
+    """The sweep's jobs, variant-major, each with its run directory's status (``check_run_dir``:
+    new, resume, extend or done); checks every run directory's settings first."""
     protocol = PAPER_PROTOCOL if protocol is None else protocol
     jobs = []
     unique = list({variant.name: variant for variant in (get_variant(v) for v in variants)}.values())
@@ -211,8 +212,7 @@ def make_jobs(
             )
             settings = resolve_settings(variant, overrides)
             check_plan(variant, protocol, settings)
-            check_run_dir(job.run_dir, make_config(variant, seed, protocol, settings))
-            jobs.append(job)
+            jobs.append((job, check_run_dir(job.run_dir, make_config(variant, seed, protocol, settings))))
     return jobs
 
 
@@ -255,8 +255,8 @@ def run_sweep(
     all_jobs = make_jobs(variants, seeds, out, protocol, overrides, device, checkpoint_minutes)
     result = SweepResult()
     jobs = []
-    for job in all_jobs:
-        if (job.run_dir / "done.json").exists():
+    for job, status in all_jobs:
+        if status == "done":
             result.skipped.append(job.name)
         else:
             jobs.append(job)
