@@ -181,6 +181,8 @@ def test_phase_changes_reset_buffer_and_schedules_keep_weights(tmp_path):
         )
         assert model._warmup_start_timestep == model.num_timesteps
         assert model.env.get_attr("sequence")[0] == phase.sequence
+        # SB3's rollout/success_rate etc. describe this phase only
+        assert not model.ep_success_buffer and not model.ep_info_buffer
         steps[phase.index] = [(0, model._n_updates)]
 
     result = run_experiment(

@@ -378,11 +378,15 @@ def begin_phase(model: ReMASTER, env: VecEnv, phase: Phase) -> None:
     """
     The protocol's reset at the start of a phase: the env with the phase's sequence, an empty
     replay buffer, both noise schedules and the warm-up restarted with the phase's decay. Weights
-    and optimiser state are left as they are.
+    and optimiser state are left as they are. SB3's 100-episode statistics (``rollout/success_rate``
+    and the rest) start over too, so that they describe this phase only.
     """
     model.set_env(env)
     model.replay_buffer.reset()
     model.restart_schedules(action_noise_decay=phase.decay_rate, neuronal_noise_decay=phase.decay_rate)
+    for statistics in (model.ep_info_buffer, model.ep_success_buffer):
+        if statistics is not None:
+            statistics.clear()
 
 
 def neuronal_noise_stds(model: ReMASTER) -> tuple[float, ...]:
