@@ -43,6 +43,7 @@ from sb3_remaster.analysis.__main__ import main as analysis_main
 from sb3_remaster.analysis.recording import record_episodes
 from sb3_remaster.experiments import plot_results, read_episode_log
 from sb3_remaster.experiments.plotting import RunData, load_runs, moving_average
+from sb3_remaster.experiments.protocol import PAPER_PROTOCOL
 from sb3_remaster.experiments.variants import VARIANTS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,6 +53,8 @@ REPORTED_VARIANTS = ("remaster", "remaster-det", "lstm")
 LEARNED_AT = 0.8
 #: Episodes of the phase over which the early success rate is averaged (= the budget of phases 2, 3).
 EARLY_EPISODES = 3000
+#: Longer pauses between two episode ends are a stopped and resumed run, not run time.
+MAX_EPISODE_GAP_S = 600.0
 
 
 # ----- small helpers -----------------------------------------------------------------------------
@@ -74,6 +77,10 @@ def fmt(mean: float, sem: float, n: int, digits: int = 3) -> str:
     return f"{mean:.{digits}f}{spread} (n={n})"
 
 
+def verdict(met: bool, n: int) -> str:
+    return ("yes" if met else "no") + (f" (n={n})" if n < 5 else "")
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
@@ -91,6 +98,21 @@ def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
 def env_kwargs_of(run: RunData) -> dict[str, Any]:
     """The env arguments the run trained with (``--set env.NAME=...``), without the sequence."""
     return dict(json.loads((run.run_dir / "config.json").read_text()).get("env_kwargs") or {})
+
+
+def not_paper_settings(run: RunData) -> str | None:
+    """Why a run is not one of the paper's protocol at the paper's settings (None if it is): the page
+    averages runs of the same variant, so they must all be the same experiment."""
+    config = json.loads((run.run_dir / "config.json").read_text())
+    if config.get("overrides"):
+        return f"overrides {config['overrides']}"
+    if config.get("env_kwargs"):
+        return f"env arguments {config['env_kwargs']}"
+    paper = PAPER_PROTOCOL.to_dict()["phases"]
+    phases = run.protocol.to_dict()["phases"]
+    if phases != paper[: len(phases)]:
+        return "not the paper's protocol"
+    return None
 
 
 def relative(path: Path, start: Path) -> str:
@@ -137,6 +159,8 @@ def run_time_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
                 continue
             rows_of_phase = log["phase"] == phase
             wall = log["wall_time"][rows_of_phase]
+            gaps = np.diff(wall)
+            seconds = float(np.sum(gaps[gaps < MAX_EPISODE_GAP_S]))  # without a resumed run's downtime
             rows.append(
                 {
                     "variant": run.variant,
@@ -144,7 +168,7 @@ def run_time_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
                     "phase": phase,
                     "episodes": int(np.sum(rows_of_phase)),
                     "env_steps": int(np.sum(log["steps"][rows_of_phase])),
-                    "minutes": round(float(wall[-1] - wall[0]) / 60.0, 1),
+                    "minutes": round(seconds / 60.0, 1),
                     "final_success_last_1000": round(float(np.mean(run.success[phase][-1000:])), 3),
                     "final_success_last_100": round(float(np.mean(run.success[phase][-100:])), 3),
                 }
@@ -270,6 +294,8 @@ def build_page(
     def speed_values(variant: str, phase: int, key: str) -> list[float]:
         return [row[key] for row in speed if row["variant"] == variant and row["phase"] == phase]
 
+    by_run = {(row["variant"], row["seed"], row["phase"]): row for row in speed}
+
     lines: list[str] = []
     add = lines.append
     add("# Reproduction of the paper's results\n")
@@ -299,57 +325,65 @@ def build_page(
     phase1 = mean_sem(finals("remaster", 1))
     target_rows.append(
         [
-            "Phase 1: success over the last 1,000 episodes",
-            "above 0.95 (Fig. 2b)",
+            "Phase 1: ReMASTER's success over the last 1,000 episodes at least 0.95",
+            "above 95% (Fig. 2b)",
             fmt(*phase1),
-            "yes" if phase1[2] and phase1[0] >= 0.95 else "no",
+            verdict(phase1[2] > 0 and phase1[0] >= 0.95, phase1[2]),
         ]
     )
-    if consistency_table:
-        high = [r for r in consistency_table if r["variant"] == "ReMASTER" and r["level"] == "high" and r["phase"] == "RGB"]
-        low = [r for r in consistency_table if r["variant"] == "ReMASTER" and r["level"] == "low" and r["phase"] == "RGB"]
-        if high and low:
-            target_rows.append(
-                [
-                    "Phase 1 consistency: high level above low level",
-                    "0.95 ± 0.02 against 0.81 ± 0.04 (Table 1)",
-                    f"{consistency.format_mean_std(high[0]['mean'], high[0]['std'])} against "
-                    f"{consistency.format_mean_std(low[0]['mean'], low[0]['std'])} (n={high[0]['n_agents']})",
-                    "yes" if high[0]["mean"] > low[0]["mean"] else "no",
-                ]
-            )
+    rgb = {r["level"]: r for r in consistency_table or [] if r["variant"] == "ReMASTER" and r["phase"] == "RGB"}
+    if "high" in rgb and "low" in rgb:
+        high, low = rgb["high"], rgb["low"]
+        target_rows.append(
+            [
+                "Phase 1 consistency: high level above low level",
+                "0.95 ± 0.02 against 0.81 ± 0.04 (Table 1, ± std)",
+                f"{consistency.format_mean_std(high['mean'], high['std'])} against "
+                f"{consistency.format_mean_std(low['mean'], low['std'])} (± std, n={high['n_agents']})",
+                verdict(high["mean"] > low["mean"], int(high["n_agents"])),
+            ]
+        )
     for phase in (2, 3):
         ours = mean_sem(finals("remaster", phase))
-        others = {v: mean_sem(finals(v, phase)) for v in ("remaster-det", "lstm") if v in variants}
-        if ours[2] == 0 or not any(o[2] for o in others.values()):
-            target_rows.append(
-                [f"Phase {phase}: ReMASTER at or above ReMASTER-det. and LSTM", "Fig. 4c-d", "not run yet", "-"]
-            )
+        others = {v: mean_sem(finals(v, phase)) for v in ("remaster-det", "lstm")}
+        compared = {v: o for v, o in others.items() if o[2] > 0}
+        claim = f"Phase {phase}: ReMASTER's final success at or above ReMASTER-det.'s and the LSTM's"
+        if ours[2] == 0 or not compared:
+            target_rows.append([claim, "Fig. 4c-d", "not run yet", "-"])
             continue
-        met = all(ours[0] >= o[0] for o in others.values() if o[2])
-        target_rows.append(
-            [
-                f"Phase {phase}: ReMASTER at or above ReMASTER-det. and LSTM (last 1,000 episodes)",
-                "ReMASTER > ReMASTER-det. > LSTM (Fig. 4c-d)",
-                "; ".join([f"ReMASTER {fmt(*ours)}"] + [f"{label(v)} {fmt(*o)}" for v, o in others.items()]),
-                "yes" if met else "no",
-            ]
-        )
-    first = mean_sem(speed_values("remaster", 1, "early_success"))
+        missing = [label(v) for v in others if v not in compared]
+        result = "; ".join([f"ReMASTER {fmt(*ours)}"] + [f"{label(v)} {fmt(*o)}" for v, o in compared.items()])
+        met = all(ours[0] >= o[0] for o in compared.values())
+        note = f" (partial: no {' or '.join(missing)} run yet)" if missing else ""
+        n = min([ours[2]] + [o[2] for o in compared.values()])
+        target_rows.append([claim, "ReMASTER above both (Fig. 4c-d)", result, verdict(met, n) + note])
+    # Relearning against learning from scratch, per seed on the runs that finished both phases
     for phase in (2, 3):
-        relearn = mean_sem(speed_values("remaster", phase, "early_success"))
-        if relearn[2] == 0:
+        pairs = [
+            (by_run[(run.variant, run.seed, 1)], by_run[(run.variant, run.seed, phase)])
+            for run in runs
+            if run.variant == "remaster" and (run.variant, run.seed, 1) in by_run and (run.variant, run.seed, phase) in by_run
+        ]
+        if not pairs:
             continue
+        first = mean_sem([a["early_success"] for a, _ in pairs])
+        relearn = mean_sem([b["early_success"] for _, b in pairs])
         target_rows.append(
             [
-                f"Phase {phase} relearned faster than phase 1 from scratch (mean success over the first "
-                f"{EARLY_EPISODES:,} episodes)",
+                f"Phase {phase} relearned faster than phase 1 from scratch: mean success over the first "
+                f"{EARLY_EPISODES:,} episodes of each (same seeds)",
                 "much better sample efficiency (Fig. 4b-d)",
-                f"phase {phase} {fmt(*relearn)} vs phase 1 {fmt(*first)}",
-                "yes" if relearn[0] > first[0] else "no",
+                f"phase {phase} {fmt(*relearn)} against phase 1 {fmt(*first)}",
+                verdict(relearn[0] > first[0], len(pairs)),
             ]
         )
-    add(markdown_table(["claim", "paper", "ours (mean ± S.E.M., n seeds)", "reproduced"], target_rows))
+    add(markdown_table(["claim", "paper", "ours (mean ± S.E.M. over seeds unless noted)", "reproduced"], target_rows))
+    add(
+        "\n\"yes (n=1)\" and the like: one seed shows it, which is no test of the claim. The relearning "
+        "comparison has the confound of the paper's own (its phase 1 anneals the noise over 3,000 "
+        "episodes, phases 2 and 3 over 750); the paper's rigorous comparison is the `control` variant "
+        "(Fig. A4: phase 3 from fresh weights with the same schedule).\n"
+    )
 
     # -- curves and tables
     add("## Success rate\n")
@@ -402,10 +436,12 @@ def build_page(
     add("\n## Consistency of sub-goal representation (Table 1)\n")
     if consistency_table is None:
         add("Not computed in this generation (`--skip-analyses`).\n")
+    elif not consistency_table:
+        add("No finished phase with a model to analyse yet.\n")
     else:
         add(
             "For the model at the end of every finished phase, "
-            f"{consistency_table[0]['episodes_recorded'] if consistency_table else ''} evaluation episodes are "
+            f"{consistency_table[0]['episodes_recorded']} evaluation episodes are "
             "recorded on that phase's sequence (the model's own end-of-phase action and neuronal noise); "
             "the successful ones are time-normalised to 30 steps (reaches at 10, 20, 30) and the cosine "
             "similarity of each neuron's profile is averaged over episode pairs and neurons "
@@ -422,7 +458,10 @@ def build_page(
     # -- clamping
     add("## Clamping the high-level state (Figure 5)\n")
     if clamp is None:
-        add("Not computed in this generation.\n")
+        add(
+            "Not computed in this generation (`--skip-analyses`, no finished ReMASTER phase, or no "
+            "successful episode to take the clamp states from).\n"
+        )
     else:
         run, phase, folders = clamp
         sequence = run.protocol.phase(phase).sequence
@@ -477,11 +516,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--clamp-episodes", type=int, default=100, help="start scenes per clamp condition")
     parser.add_argument("--seed", type=int, default=0, help="seed of the recorded scenes and noise")
     parser.add_argument("--skip-analyses", action="store_true", help="no consistency or clamping (fast)")
+    parser.add_argument(
+        "--allow-overrides", action="store_true",
+        help="also report runs with --set overrides or another protocol (by default they are left out)",
+    )
     args = parser.parse_args(argv)
     results, out, doc = Path(args.results), Path(args.out), Path(args.doc)
     out.mkdir(parents=True, exist_ok=True)
 
-    runs = [run for run in load_runs(results) if run.variant in REPORTED_VARIANTS]
+    runs = []
+    for run in load_runs(results):
+        reason = None if args.allow_overrides else not_paper_settings(run)
+        if run.variant in REPORTED_VARIANTS and reason is None:
+            runs.append(run)
+        elif run.variant in REPORTED_VARIANTS:
+            print(f"left out: {run.run_dir} ({reason})", file=sys.stderr)
     if not runs:
         raise SystemExit(f"no runs of {', '.join(REPORTED_VARIANTS)} under {results}")
     plots = plot_results(results, variants=sorted({r.variant for r in runs}), output=out / "success_rate",

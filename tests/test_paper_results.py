@@ -47,7 +47,7 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     code = paper_results.main(
         [
             "--results", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--doc", str(doc),
-            "--discussion", str(discussion), "--consistency-episodes", "4", "--clamp-episodes", "2",
+            "--discussion", str(discussion), "--consistency-episodes", "4", "--clamp-episodes", "2", "--allow-overrides",
         ]
     )
     assert code == 0

@@ -17,7 +17,14 @@ from typing import Any
 import numpy as np
 
 from sb3_remaster.experiments.protocol import Protocol
-from sb3_remaster.experiments.runner import CONFIG_FILE, CSV_FILE, read_episode_log, read_json
+from sb3_remaster.experiments.runner import (
+    CONFIG_FILE,
+    CSV_FILE,
+    DONE_FILE,
+    PROGRESS_FILE,
+    read_episode_log,
+    read_json,
+)
 from sb3_remaster.experiments.variants import VARIANTS, Variant
 
 
@@ -30,9 +37,12 @@ class RunData:
     run_dir: Path
     protocol: Protocol
     success: dict[int, np.ndarray]  # phase -> success (0/1) per phase episode, in order
+    finished_phases: frozenset[int] = frozenset()
 
     def complete(self, phase: int) -> bool:
-        return phase in self.success and len(self.success[phase]) >= self.protocol.phase(phase).episodes
+        """Whether the run finished the phase: all its episodes logged and past the phase's end (the
+        run is done or a later phase started), so that a resume cannot run them again."""
+        return phase in self.finished_phases
 
 
 def load_runs(root: str | os.PathLike[str]) -> list[RunData]:
@@ -43,19 +53,21 @@ def load_runs(root: str | os.PathLike[str]) -> list[RunData]:
         if config is None:
             continue
         log = read_episode_log(csv_path)
+        protocol = Protocol.from_dict(config["protocol"])
         success = {}
         for phase in np.unique(log["phase"]).astype(int):
             rows = log["phase"] == phase
             order = np.argsort(log["phase_episode"][rows], kind="stable")
             success[int(phase)] = log["success"][rows][order]
+        done = (csv_path.parent / DONE_FILE).exists()
+        current_phase = (read_json(csv_path.parent / PROGRESS_FILE) or {}).get("phase") or 0
+        finished = frozenset(
+            phase
+            for phase, values in success.items()
+            if len(values) >= protocol.phase(phase).episodes and (done or current_phase > phase)
+        )
         runs.append(
-            RunData(
-                config["variant"]["name"],
-                int(config["seed"]),
-                csv_path.parent,
-                Protocol.from_dict(config["protocol"]),
-                success,
-            )
+            RunData(config["variant"]["name"], int(config["seed"]), csv_path.parent, protocol, success, finished)
         )
     return runs
 
@@ -109,7 +121,7 @@ def final_table(runs: Sequence[RunData], last: int = 1000) -> list[dict[str, Any
     the phase, per seed, then mean, S.E.M. and number of seeds. Only runs that finished the phase
     count.
     """
-    phases = sorted({phase for run in runs for phase in run.success if _plotted(run, phase)})
+    phases = sorted({phase for run in runs for phase in run.finished_phases if _plotted(run, phase)})
     table = []
     for name in _order({run.variant for run in runs}):
         row: dict[str, Any] = {"variant": name, "label": _label(name)}
@@ -122,11 +134,15 @@ def final_table(runs: Sequence[RunData], last: int = 1000) -> list[dict[str, Any
             n = len(finals)
             row[phase] = (
                 float(np.mean(finals)) if n else math.nan,
-                float(np.std(finals, ddof=1) / math.sqrt(n)) if n > 1 else 0.0 if n else math.nan,
+                float(np.std(finals, ddof=1) / math.sqrt(n)) if n > 1 else math.nan,
                 n,
             )
         table.append(row)
     return table
+
+
+def _mean_sem_text(mean: float, sem: float, n: int) -> str:
+    return f"{mean:.3f} ± {sem:.3f} ({n})" if n > 1 else f"{mean:.3f} ({n})"
 
 
 def format_table(table: Sequence[dict[str, Any]], last: int = 1000) -> str:
@@ -143,7 +159,7 @@ def format_table(table: Sequence[dict[str, Any]], last: int = 1000) -> str:
         cells = []
         for phase in phases:
             mean, sem, n = row[phase]
-            cells.append("" if n == 0 else f"{mean:.3f} ± {sem:.3f} ({n})")
+            cells.append("" if n == 0 else _mean_sem_text(mean, sem, n))
         lines.append(f"| {row['label']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -186,7 +202,16 @@ def plot_results(
     prefix = Path(output) if output is not None else Path(root) / "success_rate"
     prefix.parent.mkdir(parents=True, exist_ok=True)
 
-    phases = sorted({phase for run in runs for phase in run.success if _plotted(run, phase)})
+    phases = sorted(
+        {
+            phase
+            for run in runs
+            for phase in run.success
+            if _plotted(run, phase) and (run.complete(phase) or not complete_only)
+        }
+    )
+    if not phases:
+        raise ValueError(f"no finished phase in the runs under {root}")
     names = _order({run.variant for run in runs})
     colours = list(plt.get_cmap("tab10").colors) + list(plt.get_cmap("Dark2").colors)
     registry = list(VARIANTS)
@@ -238,7 +263,7 @@ def plot_results(
     ax.axis("off")
     cells = [
         [row["label"]]
-        + ["-" if row[p][2] == 0 else f"{row[p][0]:.3f} ± {row[p][1]:.3f} ({row[p][2]})" for p in phases]
+        + ["-" if row[p][2] == 0 else _mean_sem_text(*row[p]) for p in phases]
         for row in table
     ]
     grid = ax.table(
