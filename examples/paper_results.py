@@ -47,8 +47,11 @@ from sb3_remaster.experiments.protocol import PAPER_PROTOCOL
 from sb3_remaster.experiments.variants import VARIANTS
 
 REPO = Path(__file__).resolve().parents[1]
-#: The variants of the paper's Figure 4 and Table 1 that this page reports, in this order.
-REPORTED_VARIANTS = ("remaster", "remaster-det", "lstm")
+#: The variants of the paper's Figure 4 and Table 1 that this page reports, in this order, and
+#: ``control`` (Fig. A4: phase 3 from fresh weights), the paper's rigorous test of relearning.
+REPORTED_VARIANTS = ("remaster", "remaster-det", "lstm", "control")
+#: Variants whose phase-end models go into the consistency table (Table 1's networks).
+TABLE1_VARIANTS = ("remaster", "remaster-det", "lstm")
 #: Success rate (100-episode window) that counts as "learned" for the learning-speed table.
 LEARNED_AT = 0.8
 #: Episodes of the phase over which the early success rate is averaged (= the budget of phases 2, 3).
@@ -181,6 +184,8 @@ def consistency_rows(runs: Sequence[RunData], episodes: int, seed: int) -> list[
     """Consistency of every level of every finished phase's model, from recorded evaluation episodes."""
     rows = []
     for run in runs:
+        if run.variant not in TABLE1_VARIANTS:
+            continue
         for phase in sorted(run.success):
             model_path = run.run_dir / f"model_phase{phase}.zip"
             if not run.complete(phase) or not model_path.exists():
@@ -296,6 +301,9 @@ def build_page(
 
     by_run = {(row["variant"], row["seed"], row["phase"]): row for row in speed}
 
+    def by_variant_phase(variant: str, phase: int) -> list[Mapping[str, Any]]:
+        return [row for row in speed if row["variant"] == variant and row["phase"] == phase]
+
     lines: list[str] = []
     add = lines.append
     add("# Reproduction of the paper's results\n")
@@ -375,6 +383,19 @@ def build_page(
                 "much better sample efficiency (Fig. 4b-d)",
                 f"phase {phase} {fmt(*relearn)} against phase 1 {fmt(*first)}",
                 verdict(relearn[0] > first[0], len(pairs)),
+            ]
+        )
+    control = by_variant_phase("control", 3)
+    relearned = by_variant_phase("remaster", 3)
+    if control and relearned:
+        scratch, again = mean_sem([r["early_success"] for r in control]), mean_sem([r["early_success"] for r in relearned])
+        target_rows.append(
+            [
+                "Phase 3 relearned faster than the same task learned from fresh weights with the same "
+                f"schedule (`control`): mean success over the phase's {EARLY_EPISODES:,} episodes",
+                "relearning better (Fig. A4)",
+                f"ReMASTER phase 3 {fmt(*again)} against control {fmt(*scratch)}",
+                verdict(again[0] > scratch[0], min(again[2], scratch[2])),
             ]
         )
     add(markdown_table(["claim", "paper", "ours (mean ± S.E.M. over seeds unless noted)", "reproduced"], target_rows))

@@ -39,7 +39,7 @@ def test_episodes_to_learn(paper_results):
 
 def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     protocol = make_protocol([3, 3, 3], decay_episodes=[30, 10, 10])
-    for variant, seed in (("remaster", 0), ("remaster", 1), ("lstm", 0)):
+    for variant, seed in (("remaster", 0), ("remaster", 1), ("lstm", 0), ("control", 0)):
         assert run_experiment(variant, seed, tmp_path / "runs", protocol=protocol, overrides=TINY).status == "finished"
     doc = tmp_path / "results.md"
     discussion = tmp_path / "discussion.md"
@@ -55,11 +55,13 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     for heading in ("## The paper's claims against ours", "## Success rate", "Table 1", "## Discussion"):
         assert heading in page
     assert "| ReMASTER | 2 | 2 | 2 | 0, 1 |" in page  # two seeds finished every phase
+    assert "fresh weights with the same schedule (`control`)" in page  # the control claim row
     for name in ("success_rate.png", "success_rate_final.md", "learning_speed.csv", "runs.csv",
                  "consistency_per_agent.csv"):
         assert (tmp_path / "out" / name).exists(), name
     rows = (tmp_path / "out" / "consistency_per_agent.csv").read_text().splitlines()
-    assert len(rows) == 1 + 3 * (2 * 2 + 1)  # 3 phases x (2 ReMASTER agents x 2 levels + 1 LSTM level)
+    # 3 phases x (2 ReMASTER agents x 2 levels + 1 LSTM level); the control run is not one of Table 1's
+    assert len(rows) == 1 + 3 * (2 * 2 + 1)
     # Every figure the page links exists
     for link in [part.split(")")[0] for part in page.split("](")[1:]]:
         assert (doc.parent / link).exists(), link
