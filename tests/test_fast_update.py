@@ -72,3 +72,27 @@ def test_fast_update_step_equals_reference_step():
         params.append(th.nn.utils.parameters_to_vector(model.policy.parameters()).detach())
     th.testing.assert_close(params[0], params[1], rtol=1e-5, atol=1e-7)
     assert not np.allclose(params[0].numpy(), 0)
+
+
+@pytest.mark.parametrize("n_losses", [1, 3])
+def test_sequence_gradients_leave_their_inputs_alone_and_add_up(n_losses):
+    """The reverse sweep accumulates in place: into its own buffers, never into the caller's, and one
+    sweep over K stacked losses equals K sweeps of one loss each."""
+    th.manual_seed(2)
+    core = make_policy(dict(level_sizes=(6, 4))).core.double()
+    seq_len, batch = 7, 3
+    x = th.randn(seq_len, batch, 12, dtype=th.float64)
+    state = tuple(th.randn(batch, size, dtype=th.float64) for size in core.state_sizes)
+    with th.no_grad():
+        outputs, _ = core(x, state, deterministic=True)
+    output_grads = [th.randn(n_losses, seq_len, batch, size, dtype=th.float64) for size in core.level_sizes]
+    copies = [g.clone() for g in output_grads]
+    together = core.sequence_gradients(x, state, outputs, output_grads)
+    for g, copy in zip(output_grads, copies):
+        assert th.equal(g, copy)
+    for k in range(n_losses):
+        alone = core.sequence_gradients(x, state, outputs, [g[k : k + 1] for g in output_grads])
+        for name, grads in together.items():
+            th.testing.assert_close(grads[k], alone[name][0], rtol=1e-10, atol=1e-12)
+    for g, copy in zip(output_grads, copies):
+        assert th.equal(g, copy)

@@ -182,11 +182,13 @@ class MTSRNN(RecurrentCore):
                     outputs[level].append(c[level])
                     continue
                 bias = input_drive[t] if level == 0 else biases[level]
+                # Later products accumulate in place (no copy of the partial sum; autograd-safe, as
+                # addmm's backward keeps only its factors)
                 drive = th.addmm(bias, c[level], recurrent[level])
                 if level > 0:  # bottom-up: the level below, already at this step
-                    drive = th.addmm(drive, c[level - 1], bottom_up[level - 1])
+                    drive.addmm_(c[level - 1], bottom_up[level - 1])
                 if level < n_levels - 1:  # top-down: the level above, still at the previous step
-                    drive = th.addmm(drive, c[level + 1], top_down[level])
+                    drive.addmm_(c[level + 1], top_down[level])
                 u[level] = th.lerp(u[level], drive, self._leaks[level])
                 level_noise = scaled_noise[level]
                 c[level] = th.tanh(u[level] if level_noise is None else u[level] + level_noise[t])
@@ -223,7 +225,12 @@ class MTSRNN(RecurrentCore):
         # Everything below is (seq_len, K * batch, size): the K losses side by side in the batch
         stacked = n_losses * batch_size
         tanh_slopes = [(1.0 - output**2).repeat(1, n_losses, 1) for output in outputs]
+        # Our own copies: the sweep accumulates into them in place
         grads_in = [g.transpose(0, 1).reshape(seq_len, stacked, g.shape[-1]) for g in output_grads]
+        grads_in = [
+            mine.clone() if mine.untyped_storage().data_ptr() == g.untyped_storage().data_ptr() else mine
+            for mine, g in zip(grads_in, output_grads)
+        ]
         # Where the gradient of the drive of level l goes, scaled by the leak 1/tau_l
         to_own = [(leak[l] * self.recurrent_weights[l]).t() for l in range(n_levels)]
         to_below = [None] + [(leak[l] * self.bottom_up_weights[l - 1]).t() for l in range(1, n_levels)]
@@ -241,11 +248,11 @@ class MTSRNN(RecurrentCore):
                 grad_u[l] = grad_z if previous is None else th.add(grad_z, previous, alpha=1.0 - leak[l])
                 grad_u_steps[l].append(grad_u[l])
                 if l > 0:  # bottom-up input c_{l-1}(t), same step: still to be processed
-                    pending[l - 1] = th.addmm(pending[l - 1], grad_u[l], to_below[l])
+                    pending[l - 1].addmm_(grad_u[l], to_below[l])
                 if earlier is not None:
-                    earlier[l] = th.addmm(earlier[l], grad_u[l], to_own[l])
+                    earlier[l].addmm_(grad_u[l], to_own[l])
                     if l < n_levels - 1:  # top-down input c_{l+1}(t-1)
-                        earlier[l + 1] = th.addmm(earlier[l + 1], grad_u[l], to_above[l])
+                        earlier[l + 1].addmm_(grad_u[l], to_above[l])
             if earlier is not None:
                 pending = earlier
 
