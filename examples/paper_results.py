@@ -183,7 +183,7 @@ def run_time_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
 def consistency_rows(runs: Sequence[RunData], episodes: int, seed: int) -> list[dict[str, Any]]:
     """Consistency of every level of every finished phase's model, from recorded evaluation episodes."""
     rows = []
-    for run in runs:
+    for run in sorted(runs, key=lambda run: (REPORTED_VARIANTS.index(run.variant), run.seed)):  # Table 1's order
         if run.variant not in TABLE1_VARIANTS:
             continue
         for phase in sorted(run.success):
@@ -351,20 +351,35 @@ def build_page(
                 verdict(high["mean"] > low["mean"], int(high["n_agents"])),
             ]
         )
-    for phase in (2, 3):
+    for phase in (1, 2, 3):
+        # The paper: ReMASTER above ReMASTER-det. in all three phases, and above the LSTM in the
+        # relearning phases (it claims nothing against the LSTM in phase 1)
+        rivals = ("remaster-det",) if phase == 1 else ("remaster-det", "lstm")
         ours = mean_sem(finals("remaster", phase))
-        others = {v: mean_sem(finals(v, phase)) for v in ("remaster-det", "lstm")}
+        others = {v: mean_sem(finals(v, phase)) for v in rivals}
         compared = {v: o for v, o in others.items() if o[2] > 0}
-        claim = f"Phase {phase}: ReMASTER's final success at or above ReMASTER-det.'s and the LSTM's"
+        names = " and ".join(f"{label(v)}'s" for v in rivals)
+        claim = f"Phase {phase}: ReMASTER's final success (last 1,000 episodes) at or above {names}"
+        figure = {1: "Fig. 4b", 2: "Fig. 4c", 3: "Fig. 4d"}[phase]
         if ours[2] == 0 or not compared:
-            target_rows.append([claim, "Fig. 4c-d", "not run yet", "-"])
+            target_rows.append([claim, figure, "not run yet", "-"])
             continue
         missing = [label(v) for v in others if v not in compared]
         result = "; ".join([f"ReMASTER {fmt(*ours)}"] + [f"{label(v)} {fmt(*o)}" for v, o in compared.items()])
         met = all(ours[0] >= o[0] for o in compared.values())
         note = f" (partial: no {' or '.join(missing)} run yet)" if missing else ""
         n = min([ours[2]] + [o[2] for o in compared.values()])
-        target_rows.append([claim, "ReMASTER above both (Fig. 4c-d)", result, verdict(met, n) + note])
+        target_rows.append([claim, f"ReMASTER above ({figure})", result, verdict(met, n) + note])
+    lstm = [mean_sem(finals("lstm", phase)) for phase in (1, 2, 3)]
+    if all(value[2] for value in lstm):
+        target_rows.append(
+            [
+                "The LSTM's success falls in the later phases",
+                "the alternatives' \"performance and consistency ... decreased significantly in later phases\" (Table 1 text)",
+                " → ".join(fmt(*value) for value in lstm),
+                verdict(lstm[0][0] > lstm[1][0] > lstm[2][0], min(value[2] for value in lstm)),
+            ]
+        )
     # Relearning against learning from scratch, per seed on the runs that finished both phases
     for phase in (2, 3):
         pairs = [
