@@ -563,3 +563,47 @@ def test_a_checkpoint_folder_left_by_a_kill_does_not_block_the_next(tmp_path):
     (root / "ckpt-000001" / "model.zip").write_text("partial")
     state = Checkpoints(root).save(model, {"phase": 1}, with_buffer=False)
     assert state["dir"] == "ckpt-000001" and ReMASTER.load(root / "ckpt-000001" / "model.zip") is not None
+
+
+class _CrashIn(BaseCallback):
+    """Raises once the given phase has logged ``after`` episodes (a run dying mid-phase)."""
+
+    def __init__(self, phase, target_phase, after):
+        super().__init__()
+        self.active = phase.index == target_phase
+        self.after = after
+
+    def _on_step(self):
+        if self.active and self.model.schedule_episode >= self.after:
+            raise RuntimeError("crash")
+        return True
+
+
+@pytest.mark.parametrize("crash_phase", [1, 2])
+def test_a_run_without_its_checkpoint_restarts_after_its_last_finished_phase(tmp_path, crash_phase):
+    """A clone of a run in progress has no checkpoint/ (not kept in git): the run restarts at the
+    phase after its last finished one, keeping that phase's episodes, or (none finished) starts
+    over with its log kept aside."""
+    import shutil
+
+    def crash(model, phase):
+        return [_CrashIn(phase, crash_phase, 2)]
+
+    with pytest.raises(RuntimeError, match="crash"):
+        run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY, callbacks=crash)
+    run_dir = tmp_path / "remaster" / "seed_0"
+    before = read_episode_log(run_dir / "episodes.csv")
+    assert np.sum(before["phase"] == crash_phase) == 2
+    shutil.rmtree(run_dir / "checkpoint", ignore_errors=True)  # phase 1 crashed before any checkpoint
+    if crash_phase == 1:
+        with pytest.warns(UserWarning, match="starting over"):
+            result = run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY)
+        kept = list(run_dir.glob("episodes.csv.abandoned-*"))
+        assert len(kept) == 1 and len(read_episode_log(kept[0])["phase"]) == 2
+    else:
+        phase1_lines = [line for line in (run_dir / "episodes.csv").read_text().splitlines() if line.startswith("1,")]
+        result = run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY)
+        assert [line for line in (run_dir / "episodes.csv").read_text().splitlines() if line.startswith("1,")] == phase1_lines
+    assert result.status == "finished"
+    log = read_episode_log(run_dir / "episodes.csv")
+    assert list(log["phase"]) == [1] * 3 + [2] * 3 + [3] * 3 and list(log["episode"]) == list(range(9))

@@ -29,6 +29,7 @@ import shutil
 import signal
 import time
 import traceback
+import warnings
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -569,9 +570,49 @@ class _Run:
         shutil.rmtree(tmp, ignore_errors=True)
 
     # -- the run --
+    def _state_without_checkpoint(self) -> dict[str, Any] | None:
+        """
+        Where to restart a run whose ``checkpoint/`` is gone (checkpoints are not kept in git, so a
+        clone of a run in progress has none): at the start of the phase after its last finished one,
+        from that phase's model, keeping the finished phases' episodes. ``None`` for a run that has
+        logged nothing, or that has no finished phase to restart after: it starts over, and its log
+        is kept beside as ``episodes.csv.abandoned-<time>``, never overwritten.
+        """
+        csv_path = self.run_dir / CSV_FILE
+        if not csv_path.exists() or not read_episode_log(csv_path)["phase"].size:
+            return None
+        log = read_episode_log(csv_path)
+        current = int((read_json(self.run_dir / PROGRESS_FILE) or {}).get("phase") or 0)
+        finished = [
+            phase
+            for phase in self.phases
+            if phase.index < current
+            and int(np.sum(log["phase"] == phase.index)) == phase.episodes
+            and (self.run_dir / f"model_phase{phase.index}.zip").exists()
+        ]
+        if not finished:
+            kept = csv_path.with_name(f"{CSV_FILE}.abandoned-{int(time.time())}")
+            os.replace(csv_path, kept)
+            warnings.warn(
+                f"{self.run_dir}: no checkpoint and no finished phase to resume from; starting over "
+                f"(the {log['phase'].size} episodes logged so far are kept in {kept.name})",
+                stacklevel=2,
+            )
+            return None
+        last = finished[-1]
+        model = ReMASTER.load(self.run_dir / f"model_phase{last.index}.zip", device=self.device)
+        state = {
+            "phase": self.phases[self.phases.index(last) + 1].index,
+            "phase_started": False,
+            "phase_episodes": 0,
+            "csv_rows": int(np.sum(np.isin(log["phase"], [p.index for p in finished]))),
+            "num_timesteps": model.num_timesteps,
+        }
+        return self.checkpoints.save(model, state, with_buffer=False)
+
     def execute(self) -> RunResult:
         start = time.perf_counter()
-        state = self.checkpoints.latest()
+        state = self.checkpoints.latest() or self._state_without_checkpoint()
         self.episode_log = EpisodeLog(
             self.run_dir / CSV_FILE, keep_rows=0 if state is None else state["csv_rows"]
         )
