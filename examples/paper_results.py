@@ -43,6 +43,7 @@ from sb3_remaster.analysis.__main__ import main as analysis_main
 from sb3_remaster.analysis.recording import record_episodes
 from sb3_remaster.experiments import plot_results, read_episode_log
 from sb3_remaster.experiments.plotting import RunData, load_runs, moving_average
+from sb3_remaster.experiments.plotting import mean_sem_over_seeds as mean_sem
 from sb3_remaster.experiments.protocol import PAPER_PROTOCOL
 from sb3_remaster.experiments.variants import VARIANTS
 
@@ -63,14 +64,6 @@ MAX_EPISODE_GAP_S = 600.0
 # ----- small helpers -----------------------------------------------------------------------------
 def label(variant: str) -> str:
     return VARIANTS[variant].label if variant in VARIANTS else variant
-
-
-def mean_sem(values: Sequence[float]) -> tuple[float, float, int]:
-    finite = np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64)
-    if len(finite) == 0:
-        return math.nan, math.nan, 0
-    sem = float(np.std(finite, ddof=1) / math.sqrt(len(finite))) if len(finite) > 1 else math.nan
-    return float(np.mean(finite)), sem, len(finite)
 
 
 def fmt(mean: float, sem: float, n: int, digits: int = 3) -> str:

@@ -6,19 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_experiments import TINY, TINY_PROTOCOL
 
-from sb3_remaster.experiments import make_protocol, run_experiment
+from sb3_remaster.experiments import run_experiment
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = {
-    "policy.level_sizes": [8, 4],
-    "lstm:policy.level_sizes": [8],
-    "buffer_size": 3000,
-    "learning_starts": 24,
-    "batch_size": 4,
-    "sequence_length": 8,
-    "env.max_episode_steps": 24,
-}
 
 
 @pytest.fixture(scope="module")
@@ -38,9 +30,8 @@ def test_episodes_to_learn(paper_results):
 
 
 def test_the_page_is_generated_from_runs(tmp_path, paper_results):
-    protocol = make_protocol([3, 3, 3], decay_episodes=[30, 10, 10])
     for variant, seed in (("remaster", 0), ("remaster", 1), ("lstm", 0), ("control", 0)):
-        assert run_experiment(variant, seed, tmp_path / "runs", protocol=protocol, overrides=TINY).status == "finished"
+        assert run_experiment(variant, seed, tmp_path / "runs", protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
     doc = tmp_path / "results.md"
     discussion = tmp_path / "discussion.md"
     discussion.write_text("## Discussion\n\nHand-written.\n")

@@ -242,11 +242,17 @@ def cmd_consistency(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_pca(args: argparse.Namespace) -> int:
+def _chosen_for_plot(args: argparse.Namespace, what: str) -> tuple[EpisodeRecording, EpisodeRecording, str]:
+    """The input's recording and its episodes chosen by ``--select/--last/--every`` (all allowed)."""
     rec = load_input(args.input, args)
     chosen, text = choose(rec, args.select, args.last, args.episodes, allow_all=True, every=args.every)
     if chosen.n_episodes == 0:
-        raise SystemExit(f"no episodes to analyse: {text}")
+        raise SystemExit(f"no episodes to {what}: {text}")
+    return rec, chosen, text
+
+
+def cmd_pca(args: argparse.Namespace) -> int:
+    rec, chosen, text = _chosen_for_plot(args, "analyse")
     chosen = chosen.subset(np.arange(max(0, chosen.n_episodes - args.episodes), chosen.n_episodes))
     title = f"PCA of c, {chosen.n_episodes} episodes (sequence {rec.sequence}; {text})"
     png, rows = plots.plot_pca(chosen, os.path.join(args.out_dir, "pca.png"), title=title)
@@ -267,10 +273,7 @@ def cmd_pca(args: argparse.Namespace) -> int:
 
 
 def cmd_activity(args: argparse.Namespace) -> int:
-    rec = load_input(args.input, args)
-    chosen, text = choose(rec, args.select, args.last, args.episodes, allow_all=True, every=args.every)
-    if chosen.n_episodes == 0:
-        raise SystemExit(f"no episodes to show: {text}")
+    rec, chosen, text = _chosen_for_plot(args, "show")
     episodes = list(range(max(0, chosen.n_episodes - args.episodes), chosen.n_episodes))
     shown = chosen.subset(episodes)
     neurons = {}

@@ -96,6 +96,15 @@ def mean_and_sem(curves: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, 
     return mean, sem, count
 
 
+def mean_sem_over_seeds(values: Sequence[float]) -> tuple[float, float, int]:
+    """Mean, S.E.M. (NaN for one value) and count of the finite values, one per seed."""
+    finite = np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64)
+    if len(finite) == 0:
+        return math.nan, math.nan, 0
+    sem = float(np.std(finite, ddof=1) / math.sqrt(len(finite))) if len(finite) > 1 else math.nan
+    return float(np.mean(finite)), sem, len(finite)
+
+
 def _variant(name: str) -> Variant | None:
     return VARIANTS.get(name)
 
@@ -126,16 +135,12 @@ def final_table(runs: Sequence[RunData], last: int = 1000) -> list[dict[str, Any
     for name in _order({run.variant for run in runs}):
         row: dict[str, Any] = {"variant": name, "label": _label(name)}
         for phase in phases:
-            finals = [
-                float(np.mean(run.success[phase][-last:]))
-                for run in runs
-                if run.variant == name and run.complete(phase) and _plotted(run, phase)
-            ]
-            n = len(finals)
-            row[phase] = (
-                float(np.mean(finals)) if n else math.nan,
-                float(np.std(finals, ddof=1) / math.sqrt(n)) if n > 1 else math.nan,
-                n,
+            row[phase] = mean_sem_over_seeds(
+                [
+                    float(np.mean(run.success[phase][-last:]))
+                    for run in runs
+                    if run.variant == name and run.complete(phase) and _plotted(run, phase)
+                ]
             )
         table.append(row)
     return table

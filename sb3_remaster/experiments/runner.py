@@ -579,9 +579,9 @@ class _Run:
         is kept beside as ``episodes.csv.abandoned-<time>``, never overwritten.
         """
         csv_path = self.run_dir / CSV_FILE
-        if not csv_path.exists() or not read_episode_log(csv_path)["phase"].size:
+        log = read_episode_log(csv_path) if csv_path.exists() else None
+        if log is None or not log["phase"].size:
             return None
-        log = read_episode_log(csv_path)
         current = int((read_json(self.run_dir / PROGRESS_FILE) or {}).get("phase") or 0)
         finished = [
             phase
