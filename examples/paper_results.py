@@ -1,7 +1,8 @@
 """
 Regenerate ``docs/results.md`` and every figure and table in ``docs/results/`` from the runs kept in
 the repository (``results/protocol/<variant>/seed_<s>/``: ``episodes.csv``, ``config.json``,
-``done.json`` and the ``model_phase<k>.zip`` of every finished phase)::
+``done.json``, the TensorBoard logs in ``tb/`` and the ``model_phase<k>.zip`` of every finished
+phase)::
 
     python examples/paper_results.py                 # a few minutes on one core
     python examples/paper_results.py --skip-analyses # the curves and success tables only (seconds)
@@ -18,6 +19,8 @@ What is computed (the choices are explained in the generated page):
   and the mean success over the first 3,000 episodes of the phase (the length of phases 2 and 3);
 - consistency of sub-goal representation (the paper's Table 1) of the model at the end of every
   finished phase, from ``--consistency-episodes`` recorded evaluation episodes;
+- training diagnostics from the runs' TensorBoard logs: actor and critic losses and the importance
+  ratios, per phase and over each run;
 - clamping the high (and low) level of one ReMASTER agent after phase 3 (the paper's Figure 5).
 """
 
@@ -42,7 +45,7 @@ from sb3_remaster.analysis import consistency
 from sb3_remaster.analysis.__main__ import main as analysis_main
 from sb3_remaster.analysis.recording import record_episodes
 from sb3_remaster.experiments import plot_results, read_episode_log
-from sb3_remaster.experiments.plotting import RunData, load_runs, moving_average
+from sb3_remaster.experiments.plotting import RunData, load_runs, load_training_scalars, moving_average
 from sb3_remaster.experiments.plotting import mean_sem_over_seeds as mean_sem
 from sb3_remaster.experiments.protocol import PAPER_PROTOCOL
 from sb3_remaster.experiments.variants import VARIANTS
@@ -59,6 +62,15 @@ LEARNED_AT = 0.8
 EARLY_EPISODES = 3000
 #: Longer pauses between two episode ends are a stopped and resumed run, not run time.
 MAX_EPISODE_GAP_S = 600.0
+#: TensorBoard scalars of the training diagnostics (column name -> tag), logged every 4 episodes.
+DIAGNOSTIC_TAGS = {
+    "actor_loss": "train/actor_loss",
+    "critic_loss": "train/critic_loss",
+    "rho_mean": "train/rho_mean",
+    "rho_clipped_fraction": "train/rho_clipped_fraction",
+}
+#: The diagnostics table averages over this last fraction of each phase's env steps.
+DIAGNOSTIC_TAIL = 0.2
 
 
 # ----- small helpers -----------------------------------------------------------------------------
@@ -172,6 +184,90 @@ def run_time_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
     return rows
 
 
+def phase_step_ranges(run: RunData) -> dict[int, tuple[int, int]]:
+    """Per phase in the episode log: the run's env steps at its start and at its last episode's end."""
+    log = read_episode_log(run.run_dir / "episodes.csv")
+    ranges, previous_end = {}, 0
+    for phase in sorted(run.success):
+        end = int(log["timesteps"][log["phase"] == phase].max())
+        ranges[phase], previous_end = (previous_end, end), end
+    return ranges
+
+
+def diagnostics_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
+    """Per run and finished phase: the update statistics (TensorBoard logs) averaged over the last
+    ``DIAGNOSTIC_TAIL`` of the phase's env steps. Runs without TensorBoard logs are left out."""
+    rows = []
+    for run in runs:
+        scalars = load_training_scalars(run.run_dir, list(DIAGNOSTIC_TAGS.values()))
+        if not scalars:
+            continue
+        for phase, (first, last) in phase_step_ranges(run).items():
+            if not run.complete(phase):
+                continue
+            tail_start = last - DIAGNOSTIC_TAIL * (last - first)
+            row: dict[str, Any] = {"variant": run.variant, "seed": run.seed, "phase": phase}
+            for name, tag in DIAGNOSTIC_TAGS.items():
+                steps, values = scalars.get(tag, (np.array([]), np.array([])))
+                chosen = values[(steps > tail_start) & (steps <= last)]
+                row[name] = round(float(np.mean(chosen)), 4) if chosen.size else float("nan")
+            row["final_success_last_1000"] = round(float(np.mean(run.success[phase][-1000:])), 3)
+            rows.append(row)
+    return rows
+
+
+def plot_diagnostics(runs: Sequence[RunData], output: Path) -> dict[str, Path] | None:
+    """Success rate, actor and critic loss and mean importance ratio against env steps, one column
+    per variant and one line per seed, the phase ends dotted. None if no run has TensorBoard logs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = []
+    for run in sorted(runs, key=lambda run: run.seed):
+        if run.variant in TABLE1_VARIANTS:
+            scalars = load_training_scalars(run.run_dir, ["rollout/success_rate", *DIAGNOSTIC_TAGS.values()])
+            if scalars:
+                curves.append((run, scalars))
+    if not curves:
+        return None
+    variants = [v for v in TABLE1_VARIANTS if any(run.variant == v for run, _ in curves)]
+    rows = [("rollout/success_rate", "success rate (100 episodes)", False),
+            ("train/actor_loss", "actor loss", True),
+            ("train/critic_loss", "critic loss", True),
+            ("train/rho_mean", "mean importance ratio", False)]
+    figure, axes = plt.subplots(len(rows), len(variants), figsize=(4.2 * len(variants), 9), sharex="col",
+                                squeeze=False)
+    for column, variant in enumerate(variants):
+        axes[0, column].set_title(label(variant))
+        for run, scalars in curves:
+            if run.variant != variant:
+                continue
+            for row, (tag, _, _) in enumerate(rows):
+                if tag in scalars:
+                    steps, values = scalars[tag]
+                    axes[row, column].plot(steps, moving_average(values, 10), linewidth=0.8, label=f"seed {run.seed}")
+            for _, last in phase_step_ranges(run).values():
+                for row in range(len(rows)):
+                    axes[row, column].axvline(last, color="grey", linestyle=":", linewidth=0.6)
+        for row, (_, name, log_scale) in enumerate(rows):
+            if log_scale:
+                axes[row, column].set_yscale("log")
+            if column == 0:
+                axes[row, 0].set_ylabel(name)
+        axes[-1, column].set_xlabel("env steps")
+        labelled = [axis for axis in axes[:, column] if axis.get_legend_handles_labels()[0]]
+        if labelled:
+            labelled[0].legend(fontsize=7)
+    figure.tight_layout()
+    paths = {"png": output.with_suffix(".png"), "pdf": output.with_suffix(".pdf")}
+    for path in paths.values():
+        figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return paths
+
+
 # ----- analyses ----------------------------------------------------------------------------------
 def consistency_rows(runs: Sequence[RunData], episodes: int, seed: int) -> list[dict[str, Any]]:
     """Consistency of every level of every finished phase's model, from recorded evaluation episodes."""
@@ -277,6 +373,8 @@ def build_page(
     times: Sequence[Mapping[str, Any]],
     consistency_table: Sequence[Mapping[str, Any]] | None,
     clamp: tuple[RunData, int, Mapping[str, Path]] | None,
+    diagnostics: Sequence[Mapping[str, Any]] = (),
+    diagnostics_plot: Mapping[str, Path] | None = None,
 ) -> str:
     doc_dir = doc.parent
     variants = [v for v in REPORTED_VARIANTS if any(run.variant == v for run in runs)]
@@ -461,6 +559,39 @@ def build_page(
         )
     )
 
+    # -- training diagnostics
+    add("\n## Training diagnostics\n")
+    if not diagnostics:
+        add("No TensorBoard logs (`tb/`) in the runs.\n")
+    else:
+        add(
+            "Update statistics from the runs' TensorBoard logs (`tb/` in each run folder): the actor and "
+            "critic losses, and the importance ratio rho of the current over the behaviour policy (truncated "
+            "at 16), its mean over a batch's trained positions and the fraction truncated. Without the "
+            "truncation rho's expectation over the replayed actions is 1; a mean well below 1 says the current "
+            "policy differs enough from the ones that collected the replay data (narrower, or its mean moved) "
+            "that most of rho's mass sits in a few truncated samples. Each value is the mean over the last "
+            f"{DIAGNOSTIC_TAIL:.0%} of the phase's env steps:\n"
+        )
+        add(
+            markdown_table(
+                ["variant", "seed", "phase", "actor loss", "critic loss", "mean rho", "rho truncated",
+                 "success last 1,000"],
+                [
+                    [label(r["variant"]), r["seed"], r["phase"], f"{r['actor_loss']:.3f}", f"{r['critic_loss']:.3f}",
+                     f"{r['rho_mean']:.2f}", f"{r['rho_clipped_fraction']:.4f}", r["final_success_last_1000"]]
+                    for r in diagnostics
+                ],
+            )
+        )
+        if diagnostics_plot is not None:
+            add(f"\n![training diagnostics]({relative(diagnostics_plot['png'], doc_dir)})\n")
+            add(
+                "The same over each whole run (moving mean over 10 log points, about 40 episodes; the dotted "
+                f"lines end the phases). PDF: [{relative(diagnostics_plot['pdf'], doc_dir)}]"
+                f"({relative(diagnostics_plot['pdf'], doc_dir)}).\n"
+            )
+
     # -- consistency
     add("\n## Consistency of sub-goal representation (Table 1)\n")
     if consistency_table is None:
@@ -568,6 +699,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     write_csv(out / "learning_speed.csv", speed)
     times = run_time_rows(runs)
     write_csv(out / "runs.csv", times)
+    diagnostics = diagnostics_rows(runs)
+    write_csv(out / "training_diagnostics.csv", diagnostics)
+    diagnostics_plot = plot_diagnostics(runs, out / "training_diagnostics")
 
     consistency_table = clamp = None
     if not args.skip_analyses:
@@ -585,7 +719,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             except SystemExit as error:  # e.g. no successful episode to take the clamp states from
                 print(f"no clamping: {error}", file=sys.stderr)
 
-    page = build_page(runs, out, doc, plots, speed, times, consistency_table, clamp)
+    page = build_page(runs, out, doc, plots, speed, times, consistency_table, clamp, diagnostics, diagnostics_plot)
     discussion = Path(args.discussion)
     if discussion.exists():
         page += "\n" + discussion.read_text()

@@ -607,3 +607,22 @@ def test_a_run_without_its_checkpoint_restarts_after_its_last_finished_phase(tmp
     assert result.status == "finished"
     log = read_episode_log(run_dir / "episodes.csv")
     assert list(log["phase"]) == [1] * 3 + [2] * 3 + [3] * 3 and list(log["episode"]) == list(range(9))
+
+
+def test_training_scalars_of_a_resumed_run(tmp_path):
+    """A resume repeats the steps after its checkpoint: the later session's values replace them."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from sb3_remaster.experiments.plotting import load_training_scalars
+
+    for session, (steps, value, start_time) in enumerate((((0, 10, 20, 30), 1.0, 100.0), ((20, 30, 40), 2.0, 200.0))):
+        writer = SummaryWriter(str(tmp_path / "tb"), filename_suffix=f".{session}")
+        for i, step in enumerate(steps):
+            writer.add_scalar("train/actor_loss", value, step, walltime=start_time + i)
+        writer.close()
+    scalars = load_training_scalars(tmp_path, ["train/actor_loss", "train/not_logged"])
+    assert list(scalars) == ["train/actor_loss"]
+    steps, values = scalars["train/actor_loss"]
+    assert steps.tolist() == [0, 10, 20, 30, 40]
+    assert values.tolist() == [1.0, 1.0, 2.0, 2.0, 2.0]
+    assert load_training_scalars(tmp_path / "no_run", ["train/actor_loss"]) == {}

@@ -1,5 +1,6 @@
 """The regeneration command of docs/results.md (examples/paper_results.py)."""
 
+import csv
 import importlib.util
 import math
 from pathlib import Path
@@ -7,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from test_experiments import TINY, TINY_PROTOCOL
+from torch.utils.tensorboard import SummaryWriter
 
-from sb3_remaster.experiments import run_experiment
+from sb3_remaster.experiments import read_episode_log, run_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -32,6 +34,14 @@ def test_episodes_to_learn(paper_results):
 def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     for variant, seed in (("remaster", 0), ("remaster", 1), ("lstm", 0), ("control", 0)):
         assert run_experiment(variant, seed, tmp_path / "runs", protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
+    # The tiny runs end before their first TensorBoard dump (every 10 episodes): log one run's updates
+    # here, each phase's statistics equal to its index
+    log = read_episode_log(tmp_path / "runs" / "remaster" / "seed_0" / "episodes.csv")
+    writer = SummaryWriter(str(tmp_path / "runs" / "remaster" / "seed_0" / "tb"))
+    for timesteps, phase in zip(log["timesteps"], log["phase"]):
+        for tag in paper_results.DIAGNOSTIC_TAGS.values():
+            writer.add_scalar(tag, float(phase), int(timesteps))
+    writer.close()
     doc = tmp_path / "results.md"
     discussion = tmp_path / "discussion.md"
     discussion.write_text("## Discussion\n\nHand-written.\n")
@@ -47,8 +57,14 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
         assert heading in page
     assert "| ReMASTER | 2 | 2 | 2 | 0, 1 |" in page  # two seeds finished every phase
     assert "fresh weights with the same schedule (`control`)" in page  # the control claim row
+    assert "## Training diagnostics" in page and "![training diagnostics]" in page
+    with open(tmp_path / "out" / "training_diagnostics.csv", newline="") as file:
+        diagnostics = list(csv.DictReader(file))
+    assert [(row["variant"], row["seed"], row["phase"]) for row in diagnostics] == [("remaster", "0", str(p)) for p in (1, 2, 3)]
+    for row in diagnostics:  # each phase's mean over its own steps only
+        assert float(row["actor_loss"]) == float(row["rho_mean"]) == float(row["phase"])
     for name in ("success_rate.png", "success_rate_final.md", "learning_speed.csv", "runs.csv",
-                 "consistency_per_agent.csv"):
+                 "consistency_per_agent.csv", "training_diagnostics.png"):
         assert (tmp_path / "out" / name).exists(), name
     rows = (tmp_path / "out" / "consistency_per_agent.csv").read_text().splitlines()
     # 3 phases x (2 ReMASTER agents x 2 levels + 1 LSTM level); the control run is not one of Table 1's

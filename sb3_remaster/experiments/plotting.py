@@ -22,6 +22,7 @@ from sb3_remaster.experiments.runner import (
     CSV_FILE,
     DONE_FILE,
     PROGRESS_FILE,
+    TB_DIR,
     read_episode_log,
     read_json,
 )
@@ -70,6 +71,39 @@ def load_runs(root: str | os.PathLike[str]) -> list[RunData]:
             RunData(config["variant"]["name"], int(config["seed"]), csv_path.parent, protocol, success, finished)
         )
     return runs
+
+
+def load_training_scalars(
+    run_dir: str | os.PathLike[str], tags: Sequence[str]
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """
+    A run's TensorBoard scalars (``tb/``) as (env steps, values) per tag; tags the logs lack are
+    left out. A resumed run has one event file per session, and a resume repeats the steps after
+    its checkpoint, so a later file replaces an earlier one's values from its first logged step on.
+    """
+    from tensorboard.backend.event_processing.event_accumulator import SCALARS, EventAccumulator
+
+    sessions = []
+    for path in sorted((Path(run_dir) / TB_DIR).glob("events.out.tfevents.*")):
+        accumulator = EventAccumulator(str(path), size_guidance={SCALARS: 0})
+        accumulator.Reload()
+        scalars = {
+            tag: [(event.step, event.value) for event in accumulator.Scalars(tag)]
+            for tag in tags
+            if tag in accumulator.Tags()["scalars"]
+        }
+        times = [accumulator.Scalars(tag)[0].wall_time for tag in scalars if scalars[tag]]
+        if times:
+            sessions.append((min(times), scalars))
+    merged: dict[str, list[tuple[int, float]]] = {}
+    for _, scalars in sorted(sessions, key=lambda session: session[0]):
+        first_step = min(points[0][0] for points in scalars.values() if points)
+        for tag, points in scalars.items():
+            merged[tag] = [point for point in merged.get(tag, []) if point[0] < first_step] + points
+    return {
+        tag: (np.array([step for step, _ in points]), np.array([value for _, value in points]))
+        for tag, points in merged.items()
+    }
 
 
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:
