@@ -1,9 +1,10 @@
 """
 Where an update's time goes: the torch profiler over ReMASTER updates at the paper's settings, one
-torch thread. Prints the operators by self CPU time and their counts per update (the counts do not
-depend on the machine's load, the times do), then the self time per kind of operator beside the
-unprofiled wall time of an update (the gap is Python, the profiler's own overhead and what torch
-does between operators).
+torch thread. Prints the operators by self CPU time and their calls per update (counting the calls
+an operator makes inside another, such as the ``mm`` inside ``matmul``; the counts do not depend on
+the machine's load, the times do), then per kind of operator its calls from Python (not nested)
+and self time, beside the unprofiled wall time of an update (the gap is Python and what torch does
+between operators, less the profiler's own overhead inside them).
 
     python benchmarks/profile_update.py [--updates 30] [--rows 25]
 """
@@ -65,12 +66,19 @@ def main() -> None:
     for event in events[: args.rows]:
         print(f"{event.key:40s} {event.count / args.updates:12.1f} {event.self_cpu_time_total / 1e3 / args.updates:15.3f}")
 
+    def kind_of(name: str) -> str:
+        return next((kind for kind, ops in KINDS.items() if name in ops), "other")
+
     by_kind = dict.fromkeys([*KINDS, "other"], 0.0)
-    calls = dict.fromkeys(by_kind, 0.0)
     for event in events:
-        kind = next((name for name, ops in KINDS.items() if event.key in ops), "other")
-        by_kind[kind] += event.self_cpu_time_total / 1e3 / args.updates
-        calls[kind] += event.count / args.updates
+        by_kind[kind_of(event.key)] += event.self_cpu_time_total / 1e3 / args.updates
+    calls = dict.fromkeys(by_kind, 0.0)
+    for event in prof.events():  # the operators called from Python: no operator above them
+        parent = event.cpu_parent
+        while parent is not None and not parent.name.startswith("aten::"):
+            parent = parent.cpu_parent
+        if event.name.startswith("aten::") and parent is None:
+            calls[kind_of(event.name)] += 1 / args.updates
     print(f"\n{'kind of operator':40s} {'calls/update':>12s} {'self ms/update':>15s}")
     for kind, ms in by_kind.items():
         print(f"{kind:40s} {calls[kind]:12.1f} {ms:15.3f}")

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import inspect
 import json
 import math
 import os
@@ -48,6 +49,7 @@ from sb3_remaster.experiments import plot_results, read_episode_log
 from sb3_remaster.experiments.plotting import RunData, load_runs, load_training_scalars, moving_average
 from sb3_remaster.experiments.plotting import mean_sem_over_seeds as mean_sem
 from sb3_remaster.experiments.protocol import PAPER_PROTOCOL
+from sb3_remaster.experiments.runner import LOG_INTERVAL_EPISODES
 from sb3_remaster.experiments.variants import VARIANTS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,15 +64,25 @@ LEARNED_AT = 0.8
 EARLY_EPISODES = 3000
 #: Longer pauses between two episode ends are a stopped and resumed run, not run time.
 MAX_EPISODE_GAP_S = 600.0
-#: TensorBoard scalars of the training diagnostics (column name -> tag), logged every 4 episodes.
+#: TensorBoard scalars of the training diagnostics (column name -> tag); the runner dumps them every
+#: LOG_INTERVAL_EPISODES episodes, each dump the statistics of the update before it.
 DIAGNOSTIC_TAGS = {
     "actor_loss": "train/actor_loss",
     "critic_loss": "train/critic_loss",
     "rho_mean": "train/rho_mean",
     "rho_clipped_fraction": "train/rho_clipped_fraction",
 }
+#: The figure's rows: tag -> (axis label, log scale).
+DIAGNOSTIC_PLOT_ROWS = {
+    "rollout/success_rate": ("success rate (SB3, 100 episodes)", False),
+    "train/actor_loss": ("actor loss", True),
+    "train/critic_loss": ("critic loss", True),
+    "train/rho_mean": ("mean importance ratio", False),
+}
 #: The diagnostics table averages over this last fraction of each phase's env steps.
 DIAGNOSTIC_TAIL = 0.2
+#: The importance-ratio truncation of the reported runs (the paper's settings: ReMASTER's default).
+RHO_MAX = inspect.signature(ReMASTER).parameters["rho_max"].default
 
 
 # ----- small helpers -----------------------------------------------------------------------------
@@ -83,6 +95,11 @@ def fmt(mean: float, sem: float, n: int, digits: int = 3) -> str:
         return "-"
     spread = f" ± {sem:.{digits}f}" if np.isfinite(sem) else ""
     return f"{mean:.{digits}f}{spread} (n={n})"
+
+
+def number(value: float, digits: int) -> str:
+    """A table cell: the value to ``digits`` decimals, "-" where there is none (NaN)."""
+    return f"{value:.{digits}f}" if np.isfinite(value) else "-"
 
 
 def verdict(met: bool, n: int) -> str:
@@ -194,12 +211,21 @@ def phase_step_ranges(run: RunData) -> dict[int, tuple[int, int]]:
     return ranges
 
 
-def diagnostics_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
-    """Per run and finished phase: the update statistics (TensorBoard logs) averaged over the last
-    ``DIAGNOSTIC_TAIL`` of the phase's env steps. Runs without TensorBoard logs are left out."""
+def training_scalars_of(runs: Sequence[RunData]) -> dict[Path, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """Each run's TensorBoard scalars of the diagnostics (read once: about a second per MB)."""
+    tags = sorted(set(DIAGNOSTIC_TAGS.values()) | set(DIAGNOSTIC_PLOT_ROWS))
+    return {run.run_dir: load_training_scalars(run.run_dir, tags) for run in runs}
+
+
+def diagnostics_rows(
+    runs: Sequence[RunData], scalars_by_run: Mapping[Path, Mapping[str, tuple[np.ndarray, np.ndarray]]]
+) -> list[dict[str, Any]]:
+    """Per run and finished phase: the update statistics averaged over the dumps in the last
+    ``DIAGNOSTIC_TAIL`` of the phase's env steps (NaN where there is none). Runs without TensorBoard
+    logs are left out."""
     rows = []
     for run in runs:
-        scalars = load_training_scalars(run.run_dir, list(DIAGNOSTIC_TAGS.values()))
+        scalars = scalars_by_run.get(run.run_dir)
         if not scalars:
             continue
         for phase, (first, last) in phase_step_ranges(run).items():
@@ -210,33 +236,35 @@ def diagnostics_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
             for name, tag in DIAGNOSTIC_TAGS.items():
                 steps, values = scalars.get(tag, (np.array([]), np.array([])))
                 chosen = values[(steps > tail_start) & (steps <= last)]
-                row[name] = round(float(np.mean(chosen)), 4) if chosen.size else float("nan")
+                row[name] = float(np.mean(chosen)) if chosen.size else float("nan")
+            row["n_dumps"] = int(chosen.size)
             row["final_success_last_1000"] = round(float(np.mean(run.success[phase][-1000:])), 3)
             rows.append(row)
     return rows
 
 
-def plot_diagnostics(runs: Sequence[RunData], output: Path) -> dict[str, Path] | None:
+def plot_diagnostics(
+    runs: Sequence[RunData],
+    scalars_by_run: Mapping[Path, Mapping[str, tuple[np.ndarray, np.ndarray]]],
+    output: Path,
+) -> dict[str, Path] | None:
     """Success rate, actor and critic loss and mean importance ratio against env steps, one column
-    per variant and one line per seed, the phase ends dotted. None if no run has TensorBoard logs."""
+    per variant and one line per seed, the ends of finished phases dotted. None if no run has
+    TensorBoard logs."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = []
-    for run in sorted(runs, key=lambda run: run.seed):
-        if run.variant in TABLE1_VARIANTS:
-            scalars = load_training_scalars(run.run_dir, ["rollout/success_rate", *DIAGNOSTIC_TAGS.values()])
-            if scalars:
-                curves.append((run, scalars))
+    curves = [
+        (run, scalars_by_run[run.run_dir])
+        for run in sorted(runs, key=lambda run: run.seed)
+        if run.variant in TABLE1_VARIANTS and scalars_by_run.get(run.run_dir)
+    ]
     if not curves:
         return None
     variants = [v for v in TABLE1_VARIANTS if any(run.variant == v for run, _ in curves)]
-    rows = [("rollout/success_rate", "success rate (100 episodes)", False),
-            ("train/actor_loss", "actor loss", True),
-            ("train/critic_loss", "critic loss", True),
-            ("train/rho_mean", "mean importance ratio", False)]
+    rows = list(DIAGNOSTIC_PLOT_ROWS.items())
     figure, axes = plt.subplots(len(rows), len(variants), figsize=(4.2 * len(variants), 9), sharex="col",
                                 squeeze=False)
     for column, variant in enumerate(variants):
@@ -244,14 +272,15 @@ def plot_diagnostics(runs: Sequence[RunData], output: Path) -> dict[str, Path] |
         for run, scalars in curves:
             if run.variant != variant:
                 continue
-            for row, (tag, _, _) in enumerate(rows):
+            for row, (tag, _) in enumerate(rows):
                 if tag in scalars:
                     steps, values = scalars[tag]
                     axes[row, column].plot(steps, moving_average(values, 10), linewidth=0.8, label=f"seed {run.seed}")
-            for _, last in phase_step_ranges(run).values():
-                for row in range(len(rows)):
-                    axes[row, column].axvline(last, color="grey", linestyle=":", linewidth=0.6)
-        for row, (_, name, log_scale) in enumerate(rows):
+            for phase, (_, last) in phase_step_ranges(run).items():
+                if run.complete(phase):
+                    for row in range(len(rows)):
+                        axes[row, column].axvline(last, color="grey", linestyle=":", linewidth=0.6)
+        for row, (_, (name, log_scale)) in enumerate(rows):
             if log_scale:
                 axes[row, column].set_yscale("log")
             if column == 0:
@@ -565,21 +594,24 @@ def build_page(
         add("No TensorBoard logs (`tb/`) in the runs.\n")
     else:
         add(
-            "Update statistics from the runs' TensorBoard logs (`tb/` in each run folder): the actor and "
-            "critic losses, and the importance ratio rho of the current over the behaviour policy (truncated "
-            "at 16), its mean over a batch's trained positions and the fraction truncated. Without the "
-            "truncation rho's expectation over the replayed actions is 1; a mean well below 1 says the current "
-            "policy differs enough from the ones that collected the replay data (narrower, or its mean moved) "
-            "that most of rho's mass sits in a few truncated samples. Each value is the mean over the last "
-            f"{DIAGNOSTIC_TAIL:.0%} of the phase's env steps:\n"
+            "Update statistics from the runs' TensorBoard logs (`tb/` in each run folder), dumped every "
+            f"{LOG_INTERVAL_EPISODES} episodes, each dump the statistics of the one update before it: the actor "
+            "and critic losses, and the importance ratio rho of the current over the behaviour policy "
+            f"(truncated at rho_max = {RHO_MAX:g}), its mean over the batch's trained positions and the "
+            "fraction truncated. Untruncated, rho's expectation over the replayed actions is 1, so one minus "
+            "the mean is roughly the share of rho's mass that the truncation cuts off, in the few samples where "
+            "the current policy is far more likely than the one that acted (the current one being narrower, or "
+            f"its mean moved). Each value is the mean over the dumps in the last {DIAGNOSTIC_TAIL:.0%} of the "
+            "phase's env steps:\n"
         )
         add(
             markdown_table(
-                ["variant", "seed", "phase", "actor loss", "critic loss", "mean rho", "rho truncated",
+                ["variant", "seed", "phase", "actor loss", "critic loss", "mean rho", "rho truncated", "dumps",
                  "success last 1,000"],
                 [
-                    [label(r["variant"]), r["seed"], r["phase"], f"{r['actor_loss']:.3f}", f"{r['critic_loss']:.3f}",
-                     f"{r['rho_mean']:.2f}", f"{r['rho_clipped_fraction']:.4f}", r["final_success_last_1000"]]
+                    [label(r["variant"]), r["seed"], r["phase"], number(r["actor_loss"], 3),
+                     number(r["critic_loss"], 3), number(r["rho_mean"], 2), number(r["rho_clipped_fraction"], 4),
+                     r["n_dumps"], r["final_success_last_1000"]]
                     for r in diagnostics
                 ],
             )
@@ -587,9 +619,10 @@ def build_page(
         if diagnostics_plot is not None:
             add(f"\n![training diagnostics]({relative(diagnostics_plot['png'], doc_dir)})\n")
             add(
-                "The same over each whole run (moving mean over 10 log points, about 40 episodes; the dotted "
-                f"lines end the phases). PDF: [{relative(diagnostics_plot['pdf'], doc_dir)}]"
-                f"({relative(diagnostics_plot['pdf'], doc_dir)}).\n"
+                "The same over each whole run (moving mean over 10 dumps, about "
+                f"{10 * LOG_INTERVAL_EPISODES} episodes; the dotted lines end the finished phases; SB3's success "
+                "rate restarts empty when a run resumes). PDF: "
+                f"[{relative(diagnostics_plot['pdf'], doc_dir)}]({relative(diagnostics_plot['pdf'], doc_dir)}).\n"
             )
 
     # -- consistency
@@ -699,9 +732,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     write_csv(out / "learning_speed.csv", speed)
     times = run_time_rows(runs)
     write_csv(out / "runs.csv", times)
-    diagnostics = diagnostics_rows(runs)
+    training_scalars = training_scalars_of(runs)
+    diagnostics = diagnostics_rows(runs, training_scalars)
     write_csv(out / "training_diagnostics.csv", diagnostics)
-    diagnostics_plot = plot_diagnostics(runs, out / "training_diagnostics")
+    diagnostics_plot = plot_diagnostics(runs, training_scalars, out / "training_diagnostics")
 
     consistency_table = clamp = None
     if not args.skip_analyses:

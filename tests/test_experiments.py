@@ -610,19 +610,29 @@ def test_a_run_without_its_checkpoint_restarts_after_its_last_finished_phase(tmp
 
 
 def test_training_scalars_of_a_resumed_run(tmp_path):
-    """A resume repeats the steps after its checkpoint: the later session's values replace them."""
+    """A resume repeats the steps after its checkpoint: the later session's values replace them, for
+    every tag from the first step the session logged anything at."""
     from torch.utils.tensorboard import SummaryWriter
 
     from sb3_remaster.experiments.plotting import load_training_scalars
 
-    for session, (steps, value, start_time) in enumerate((((0, 10, 20, 30), 1.0, 100.0), ((20, 30, 40), 2.0, 200.0))):
+    sessions = (
+        {"train/actor_loss": (0, 10, 20, 30), "rollout/success_rate": (0, 10, 20, 30), "train/rho_mean": (10, 20, 30)},
+        # the resumed session dumps the success rate before its first update, and no rho
+        {"train/actor_loss": (30, 40), "rollout/success_rate": (20, 30, 40)},
+    )
+    for session, tags in enumerate(sessions):
         writer = SummaryWriter(str(tmp_path / "tb"), filename_suffix=f".{session}")
-        for i, step in enumerate(steps):
-            writer.add_scalar("train/actor_loss", value, step, walltime=start_time + i)
+        for tag, steps in tags.items():
+            for step in steps:
+                writer.add_scalar(tag, float(session), step, walltime=100.0 * (session + 1) + step)
         writer.close()
-    scalars = load_training_scalars(tmp_path, ["train/actor_loss", "train/not_logged"])
-    assert list(scalars) == ["train/actor_loss"]
-    steps, values = scalars["train/actor_loss"]
-    assert steps.tolist() == [0, 10, 20, 30, 40]
-    assert values.tolist() == [1.0, 1.0, 2.0, 2.0, 2.0]
+    scalars = load_training_scalars(tmp_path, ["train/actor_loss", "train/rho_mean", "rollout/success_rate", "train/x"])
+    assert sorted(scalars) == ["rollout/success_rate", "train/actor_loss", "train/rho_mean"]
+    as_lists = {tag: (steps.tolist(), values.tolist()) for tag, (steps, values) in scalars.items()}
+    assert as_lists["train/actor_loss"] == ([0, 10, 30, 40], [0.0, 0.0, 1.0, 1.0])
+    assert as_lists["rollout/success_rate"] == ([0, 10, 20, 30, 40], [0.0, 0.0, 1.0, 1.0, 1.0])
+    assert as_lists["train/rho_mean"] == ([10], [0.0])
+    # asking for one tag alone merges it the same way
+    assert load_training_scalars(tmp_path, ["train/actor_loss"])["train/actor_loss"][0].tolist() == [0, 10, 30, 40]
     assert load_training_scalars(tmp_path / "no_run", ["train/actor_loss"]) == {}

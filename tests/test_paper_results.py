@@ -1,6 +1,7 @@
 """The regeneration command of docs/results.md (examples/paper_results.py)."""
 
 import csv
+import dataclasses
 import importlib.util
 import math
 from pathlib import Path
@@ -11,6 +12,7 @@ from test_experiments import TINY, TINY_PROTOCOL
 from torch.utils.tensorboard import SummaryWriter
 
 from sb3_remaster.experiments import read_episode_log, run_experiment
+from sb3_remaster.experiments.plotting import load_runs
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,12 +37,14 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     for variant, seed in (("remaster", 0), ("remaster", 1), ("lstm", 0), ("control", 0)):
         assert run_experiment(variant, seed, tmp_path / "runs", protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
     # The tiny runs end before their first TensorBoard dump (every 10 episodes): log one run's updates
-    # here, each phase's statistics equal to its index
-    log = read_episode_log(tmp_path / "runs" / "remaster" / "seed_0" / "episodes.csv")
-    writer = SummaryWriter(str(tmp_path / "runs" / "remaster" / "seed_0" / "tb"))
+    # here, one dump per episode, valued at its env step, none in phase 2
+    run_dir = tmp_path / "runs" / "remaster" / "seed_0"
+    log = read_episode_log(run_dir / "episodes.csv")
+    writer = SummaryWriter(str(run_dir / "tb"))
     for timesteps, phase in zip(log["timesteps"], log["phase"]):
-        for tag in paper_results.DIAGNOSTIC_TAGS.values():
-            writer.add_scalar(tag, float(phase), int(timesteps))
+        if phase != 2:
+            for tag in paper_results.DIAGNOSTIC_TAGS.values():
+                writer.add_scalar(tag, float(timesteps), int(timesteps))
     writer.close()
     doc = tmp_path / "results.md"
     discussion = tmp_path / "discussion.md"
@@ -61,8 +65,16 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     with open(tmp_path / "out" / "training_diagnostics.csv", newline="") as file:
         diagnostics = list(csv.DictReader(file))
     assert [(row["variant"], row["seed"], row["phase"]) for row in diagnostics] == [("remaster", "0", str(p)) for p in (1, 2, 3)]
-    for row in diagnostics:  # each phase's mean over its own steps only
-        assert float(row["actor_loss"]) == float(row["rho_mean"]) == float(row["phase"])
+    for row in diagnostics:  # the mean of the dumps in the last 20% of the phase's steps, from its start
+        phase = int(row["phase"])
+        start = log["timesteps"][log["phase"] < phase].max(initial=0)
+        end = log["timesteps"][log["phase"] == phase].max()
+        dumps = [t for t in log["timesteps"][log["phase"] == phase] if t > end - 0.2 * (end - start)]
+        if phase == 2:
+            assert math.isnan(float(row["actor_loss"])) and row["n_dumps"] == "0"
+        else:
+            assert float(row["actor_loss"]) == pytest.approx(np.mean(dumps)) and int(row["n_dumps"]) == len(dumps)
+    assert "| ReMASTER | 0 | 2 | - | - | - | - | 0 |" in page  # no dumps: no numbers
     for name in ("success_rate.png", "success_rate_final.md", "learning_speed.csv", "runs.csv",
                  "consistency_per_agent.csv", "training_diagnostics.png"):
         assert (tmp_path / "out" / name).exists(), name
@@ -83,3 +95,13 @@ def test_the_committed_results_regenerate(tmp_path, paper_results):
     assert paper_results.main(["--results", str(results), "--out", str(tmp_path / "out"), "--doc", str(doc),
                                "--skip-analyses"]) == 0
     assert "| ReMASTER |" in doc.read_text()
+
+
+def test_training_diagnostics_only_of_finished_phases(tmp_path, paper_results):
+    assert run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
+    run = dataclasses.replace(load_runs(tmp_path)[0], finished_phases=frozenset({1}))  # as if phase 2 were running
+    steps = np.arange(0, 1000, 4)
+    scalars = {tag: (steps, np.ones(len(steps))) for tag in paper_results.DIAGNOSTIC_TAGS.values()}
+    rows = paper_results.diagnostics_rows([run], {run.run_dir: scalars})
+    assert [row["phase"] for row in rows] == [1]
+    assert paper_results.diagnostics_rows([run], {}) == []  # no TensorBoard logs

@@ -79,7 +79,9 @@ def load_training_scalars(
     """
     A run's TensorBoard scalars (``tb/``) as (env steps, values) per tag; tags the logs lack are
     left out. A resumed run has one event file per session, and a resume repeats the steps after
-    its checkpoint, so a later file replaces an earlier one's values from its first logged step on.
+    its checkpoint, so a later session replaces every tag's earlier values from the first step it
+    logged anything at. (Dumps the killed session wrote between its checkpoint and that step, up to
+    one dump interval, are kept.)
     """
     from tensorboard.backend.event_processing.event_accumulator import SCALARS, EventAccumulator
 
@@ -87,22 +89,26 @@ def load_training_scalars(
     for path in sorted((Path(run_dir) / TB_DIR).glob("events.out.tfevents.*")):
         accumulator = EventAccumulator(str(path), size_guidance={SCALARS: 0})
         accumulator.Reload()
+        logged = [accumulator.Scalars(tag) for tag in accumulator.Tags()["scalars"]]
+        logged = [events for events in logged if events]
+        if not logged:
+            continue
+        start_time = min(events[0].wall_time for events in logged)
+        first_step = min(events[0].step for events in logged)
         scalars = {
             tag: [(event.step, event.value) for event in accumulator.Scalars(tag)]
             for tag in tags
             if tag in accumulator.Tags()["scalars"]
         }
-        times = [accumulator.Scalars(tag)[0].wall_time for tag in scalars if scalars[tag]]
-        if times:
-            sessions.append((min(times), scalars))
+        sessions.append((start_time, first_step, scalars))
     merged: dict[str, list[tuple[int, float]]] = {}
-    for _, scalars in sorted(sessions, key=lambda session: session[0]):
-        first_step = min(points[0][0] for points in scalars.values() if points)
-        for tag, points in scalars.items():
-            merged[tag] = [point for point in merged.get(tag, []) if point[0] < first_step] + points
+    for _, first_step, scalars in sorted(sessions, key=lambda session: session[0]):
+        for tag in set(merged) | set(scalars):
+            merged[tag] = [point for point in merged.get(tag, []) if point[0] < first_step] + scalars.get(tag, [])
     return {
-        tag: (np.array([step for step, _ in points]), np.array([value for _, value in points]))
-        for tag, points in merged.items()
+        tag: (np.array([step for step, _ in merged[tag]]), np.array([value for _, value in merged[tag]]))
+        for tag in tags
+        if merged.get(tag)
     }
 
 

@@ -62,6 +62,8 @@ PROGRESS_FILE = "progress.json"
 ERROR_FILE = "error.txt"
 CHECKPOINT_DIR = "checkpoint"
 TB_DIR = "tb"
+#: Episodes between two TensorBoard dumps; a dump holds the last update's ``train/`` statistics.
+LOG_INTERVAL_EPISODES = 10
 FINAL_MODEL = "model_final.zip"
 
 #: Columns of ``episodes.csv``, one row per finished episode.
@@ -655,7 +657,7 @@ class _Run:
                     model.learn(
                         max_episodes=remaining,
                         callback=callbacks,
-                        log_interval=10,
+                        log_interval=LOG_INTERVAL_EPISODES,
                         reset_num_timesteps=False,
                         progress_bar=self.progress_bar,
                     )
