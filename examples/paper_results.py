@@ -62,8 +62,9 @@ TABLE1_VARIANTS = ("remaster", "remaster-det", "lstm")
 LEARNED_AT = 0.8
 #: Episodes of the phase over which the early success rate is averaged (= the budget of phases 2, 3).
 EARLY_EPISODES = 3000
-#: Longer pauses between two episode ends are a stopped and resumed run, not run time.
-MAX_EPISODE_GAP_S = 600.0
+#: An episode takes seconds; a longer pause between two episode ends is a stopped (or paused) and
+#: resumed run, not run time.
+MAX_EPISODE_GAP_S = 60.0
 #: TensorBoard scalars of the training diagnostics (column name -> tag); the runner dumps them every
 #: LOG_INTERVAL_EPISODES episodes, each dump the statistics of the update before it.
 DIAGNOSTIC_TAGS = {
@@ -576,7 +577,7 @@ def build_page(
             speed_rows,
         )
     )
-    add("\nEvery run and phase (wall time: first to last episode end, with two runs sharing the machine's 2 cores):\n")
+    add("\nEvery run and phase (wall time: first to last episode end without pauses of over a minute, with two runs sharing the machine's 2 cores):\n")
     add(
         markdown_table(
             ["variant", "seed", "phase", "episodes", "env steps", "minutes", "success last 1,000", "last 100"],
