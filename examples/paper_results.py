@@ -249,9 +249,9 @@ def plot_diagnostics(
     scalars_by_run: Mapping[Path, Mapping[str, tuple[np.ndarray, np.ndarray]]],
     output: Path,
 ) -> dict[str, Path] | None:
-    """Success rate, actor and critic loss and mean importance ratio against env steps, one column
-    per variant and one line per seed, the ends of finished phases dotted. None if no run has
-    TensorBoard logs."""
+    """Success rate, actor and critic loss and mean importance ratio against env steps over the
+    finished phases, one column per variant and one line per seed, the phase ends dotted. None if
+    no run has TensorBoard logs."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -260,7 +260,7 @@ def plot_diagnostics(
     curves = [
         (run, scalars_by_run[run.run_dir])
         for run in sorted(runs, key=lambda run: run.seed)
-        if run.variant in TABLE1_VARIANTS and scalars_by_run.get(run.run_dir)
+        if run.variant in TABLE1_VARIANTS and run.finished_phases and scalars_by_run.get(run.run_dir)
     ]
     if not curves:
         return None
@@ -273,14 +273,17 @@ def plot_diagnostics(
         for run, scalars in curves:
             if run.variant != variant:
                 continue
+            # Finished phases only, as everywhere on the page
+            ends = [last for phase, (_, last) in phase_step_ranges(run).items() if run.complete(phase)]
             for row, (tag, _) in enumerate(rows):
-                if tag in scalars:
+                if tag in scalars and ends:
                     steps, values = scalars[tag]
-                    axes[row, column].plot(steps, moving_average(values, 10), linewidth=0.8, label=f"seed {run.seed}")
-            for phase, (_, last) in phase_step_ranges(run).items():
-                if run.complete(phase):
-                    for row in range(len(rows)):
-                        axes[row, column].axvline(last, color="grey", linestyle=":", linewidth=0.6)
+                    shown = steps <= max(ends)
+                    axes[row, column].plot(steps[shown], moving_average(values[shown], 10), linewidth=0.8,
+                                           label=f"seed {run.seed}")
+            for end in ends:
+                for row in range(len(rows)):
+                    axes[row, column].axvline(end, color="grey", linestyle=":", linewidth=0.6)
         for row, (_, (name, log_scale)) in enumerate(rows):
             if log_scale:
                 axes[row, column].set_yscale("log")
@@ -620,8 +623,8 @@ def build_page(
         if diagnostics_plot is not None:
             add(f"\n![training diagnostics]({relative(diagnostics_plot['png'], doc_dir)})\n")
             add(
-                "The same over each whole run (moving mean over 10 dumps, about "
-                f"{10 * LOG_INTERVAL_EPISODES} episodes; the dotted lines end the finished phases; SB3's success "
+                "The same over each run's finished phases (moving mean over 10 dumps, about "
+                f"{10 * LOG_INTERVAL_EPISODES} episodes; the dotted lines end the phases; SB3's success "
                 "rate restarts empty when a run resumes). PDF: "
                 f"[{relative(diagnostics_plot['pdf'], doc_dir)}]({relative(diagnostics_plot['pdf'], doc_dir)}).\n"
             )
