@@ -204,10 +204,8 @@ def run_time_rows(runs: Sequence[RunData]) -> list[dict[str, Any]]:
 
 def phase_step_ranges(run: RunData) -> dict[int, tuple[int, int]]:
     """Per phase in the episode log: the run's env steps at its start and at its last episode's end."""
-    log = read_episode_log(run.run_dir / "episodes.csv")
     ranges, previous_end = {}, 0
-    for phase in sorted(run.success):
-        end = int(log["timesteps"][log["phase"] == phase].max())
+    for phase, end in sorted(run.phase_end_timesteps.items()):
         ranges[phase], previous_end = (previous_end, end), end
     return ranges
 
@@ -276,7 +274,7 @@ def plot_diagnostics(
             # Finished phases only, as everywhere on the page
             ends = [last for phase, (_, last) in phase_step_ranges(run).items() if run.complete(phase)]
             for row, (tag, _) in enumerate(rows):
-                if tag in scalars and ends:
+                if tag in scalars:
                     steps, values = scalars[tag]
                     shown = steps <= max(ends)
                     axes[row, column].plot(steps[shown], moving_average(values[shown], 10), linewidth=0.8,

@@ -10,7 +10,7 @@ import csv
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,8 @@ class RunData:
     protocol: Protocol
     success: dict[int, np.ndarray]  # phase -> success (0/1) per phase episode, in order
     finished_phases: frozenset[int] = frozenset()
+    #: phase -> the run's env steps at the end of the phase's last logged episode
+    phase_end_timesteps: dict[int, int] = field(default_factory=dict)
 
     def complete(self, phase: int) -> bool:
         """Whether the run finished the phase: all its episodes logged and past the phase's end (the
@@ -55,11 +57,12 @@ def load_runs(root: str | os.PathLike[str]) -> list[RunData]:
             continue
         log = read_episode_log(csv_path)
         protocol = Protocol.from_dict(config["protocol"])
-        success = {}
+        success, phase_ends = {}, {}
         for phase in np.unique(log["phase"]).astype(int):
             rows = log["phase"] == phase
             order = np.argsort(log["phase_episode"][rows], kind="stable")
             success[int(phase)] = log["success"][rows][order]
+            phase_ends[int(phase)] = int(log["timesteps"][rows].max())
         done = (csv_path.parent / DONE_FILE).exists()
         current_phase = (read_json(csv_path.parent / PROGRESS_FILE) or {}).get("phase") or 0
         finished = frozenset(
@@ -68,7 +71,9 @@ def load_runs(root: str | os.PathLike[str]) -> list[RunData]:
             if len(values) >= protocol.phase(phase).episodes and (done or current_phase > phase)
         )
         runs.append(
-            RunData(config["variant"]["name"], int(config["seed"]), csv_path.parent, protocol, success, finished)
+            RunData(
+                config["variant"]["name"], int(config["seed"]), csv_path.parent, protocol, success, finished, phase_ends
+            )
         )
     return runs
 
@@ -89,17 +94,13 @@ def load_training_scalars(
     for path in sorted((Path(run_dir) / TB_DIR).glob("events.out.tfevents.*")):
         accumulator = EventAccumulator(str(path), size_guidance={SCALARS: 0})
         accumulator.Reload()
-        logged = [accumulator.Scalars(tag) for tag in accumulator.Tags()["scalars"]]
-        logged = [events for events in logged if events]
+        logged = {tag: accumulator.Scalars(tag) for tag in accumulator.Tags()["scalars"]}
+        logged = {tag: events for tag, events in logged.items() if events}
         if not logged:
             continue
-        start_time = min(events[0].wall_time for events in logged)
-        first_step = min(events[0].step for events in logged)
-        scalars = {
-            tag: [(event.step, event.value) for event in accumulator.Scalars(tag)]
-            for tag in tags
-            if tag in accumulator.Tags()["scalars"]
-        }
+        start_time = min(events[0].wall_time for events in logged.values())
+        first_step = min(events[0].step for events in logged.values())
+        scalars = {tag: [(event.step, event.value) for event in logged[tag]] for tag in tags if tag in logged}
         sessions.append((start_time, first_step, scalars))
     merged: dict[str, list[tuple[int, float]]] = {}
     for _, first_step, scalars in sorted(sessions, key=lambda session: session[0]):
