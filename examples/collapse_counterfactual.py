@@ -11,7 +11,10 @@ the one change each makes:
 - ``replica``: no change (checks that the branches stay identical);
 - ``skip``: the updates made between ``--skip LO HI`` env steps run as usual (same random draws)
   but their change to the weights and optimiser state is undone;
-- ``rho1``: the importance ratio is truncated at 1 instead of 16 from the fork on.
+- ``NAME:KEY=VALUE[;KEY=VALUE]``: ReMASTER arguments set from the fork on, e.g. ``rho1:rho_max=1``
+  (the importance ratio truncated at 1 instead of 16) or ``clip1:max_grad_norm=1``.
+
+``--branches`` lists them (default ``replica,skip,rho1:rho_max=1``).
 
 The parent goes on unchanged to ``--episodes``. Output under ``--out``:
 
@@ -35,6 +38,7 @@ import argparse
 import copy
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +68,26 @@ COLUMNS = (
     "reward_max",
     "skipped",  # 1 where the branch undid the update
 )
-BRANCHES = ("replica", "skip", "rho1")
+DEFAULT_BRANCHES = "replica,skip,rho1:rho_max=1"
+
+
+def parse_branches(text: str) -> dict[str, dict[str, float]]:
+    """``replica,skip,rho1:rho_max=1`` -> {"replica": {}, "skip": {}, "rho1": {"rho_max": 1.0}}."""
+    branches: dict[str, dict[str, float]] = {}
+    for item in text.split(","):
+        name, _, settings = item.partition(":")
+        if name in branches or name in ("main", "run") or not name.isidentifier():
+            raise argparse.ArgumentTypeError(f"branch names must be distinct identifiers other than main and run, got {name!r}")
+        if not settings and name not in ("replica", "skip"):
+            raise argparse.ArgumentTypeError(f"branch {name!r} needs settings (NAME:KEY=VALUE) or must be replica or skip")
+        changes = {}
+        for setting in filter(None, settings.split(";")):
+            key, _, value = setting.partition("=")
+            if not hasattr(ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", _init_setup_model=False), key):
+                raise argparse.ArgumentTypeError(f"branch {name!r}: {key!r} is not a ReMASTER argument")
+            changes[key] = float(value)
+        branches[name] = changes
+    return branches
 
 
 class Diagnostics:
@@ -87,7 +110,9 @@ class Diagnostics:
             self.records.clear()
 
 
-def instrument(out: Path, fork_at: int, skip: tuple[int, int], child_episodes: int) -> Diagnostics:
+def instrument(
+    out: Path, fork_at: int, skip: tuple[int, int], child_episodes: int, branches: dict[str, dict[str, float]]
+) -> Diagnostics:
     diag = Diagnostics(out, "main")
     forked = [False]
     child_episode_count = [0]
@@ -129,7 +154,7 @@ def instrument(out: Path, fork_at: int, skip: tuple[int, int], child_episodes: i
 
     def fork_branches(model: ReMASTER) -> None:
         diag.flush()
-        for branch in BRANCHES:
+        for branch, changes in branches.items():
             if os.fork() == 0:
                 diag.switch(out, branch)
                 # A branch writes only its own folder: no run files, checkpoints or TensorBoard
@@ -138,8 +163,9 @@ def instrument(out: Path, fork_at: int, skip: tuple[int, int], child_episodes: i
                 runner._Run.checkpoint_due = lambda self: False
                 runner._Run.write_progress = lambda self, *args, **kwargs: None
                 Logger.dump = lambda self, step=0: None
-                if branch == "rho1":
-                    model.rho_max = 1.0
+                for key, value in changes.items():
+                    setattr(model, key, value)
+                model._check_arguments()
                 return
 
     def gradient_step_measured(self, data):
@@ -204,7 +230,7 @@ def load_diagnostics(branch_dir: Path) -> np.ndarray:
     return np.concatenate([np.load(f) for f in files]) if files else np.zeros((0, len(COLUMNS)))
 
 
-def summarize(out: Path, fork_at: int, skip: tuple[int, int], block: int = 25) -> str:
+def summarize(out: Path, fork_at: int, skip: tuple[int, int], branches: Sequence[str], block: int = 25) -> str:
     """Markdown: each branch's success after the fork in blocks of ``block`` episodes, and the
     updates of the parent around the skipped window beside their typical size before the fork."""
     lines = [f"# Counterfactual branches forked at {fork_at:,} env steps", ""]
@@ -212,7 +238,7 @@ def summarize(out: Path, fork_at: int, skip: tuple[int, int], block: int = 25) -
     parent = runner.read_episode_log(run_csv)
     after = parent["timesteps"] > fork_at
     outcomes = {"main (no change)": (parent["success"][after], parent["steps"][after])}
-    for branch in BRANCHES:
+    for branch in branches:
         path = out / branch / "episodes.csv"
         if path.exists():
             rows = np.loadtxt(path, delimiter=",", ndmin=2)
@@ -253,25 +279,26 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--skip", type=int, nargs=2, metavar=("LO", "HI"), required=True, help="Env steps whose updates the 'skip' branch undoes")
     parser.add_argument("--child-episodes", type=int, default=150, help="Episodes each branch runs after the fork (default: 150)")
     parser.add_argument("--out", type=Path, required=True, help="Output folder")
+    parser.add_argument("--branches", type=parse_branches, default=DEFAULT_BRANCHES, help=f"Branches to fork (default {DEFAULT_BRANCHES})")
     parser.add_argument("--summarize", action="store_true", help="Only write summary.md of an existing --out")
     args = parser.parse_args(argv)
     if args.summarize:
-        text = summarize(args.out, args.fork_at, tuple(args.skip))
+        text = summarize(args.out, args.fork_at, tuple(args.skip), list(args.branches))
         (args.out / "summary.md").write_text(text)
         print(text)
         return
     if args.skip[0] < args.fork_at:
         parser.error(f"--skip LO ({args.skip[0]}) must not be before --fork-at ({args.fork_at})")
-    diag = instrument(args.out, args.fork_at, tuple(args.skip), args.child_episodes)
+    diag = instrument(args.out, args.fork_at, tuple(args.skip), args.child_episodes, args.branches)
     run_args = ["run", "--variant", args.variant, "--seed", str(args.seed), "--out", str(args.out / "run"), "--no-progress",
                 "--episodes", str(args.episodes), "--sequences", args.sequences, "--decay-episodes", str(args.decay_episodes)]
     try:
         experiments_main(run_args)
     finally:
         diag.flush()
-    for _ in BRANCHES:  # the branches end on their own after --child-episodes
+    for _ in args.branches:  # the branches end on their own after --child-episodes
         os.wait()
-    text = summarize(args.out, args.fork_at, tuple(args.skip))
+    text = summarize(args.out, args.fork_at, tuple(args.skip), list(args.branches))
     (args.out / "summary.md").write_text(text)
     print(text)
 

@@ -1,5 +1,6 @@
 """ReMASTER as an SB3 algorithm: running, predicting, saving, callbacks, vec envs, logging, errors."""
 
+import math
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -227,6 +228,28 @@ def test_nan_loss_stops_before_weights_change():
     assert th.equal(before, th.nn.utils.parameters_to_vector(model.policy.parameters()))
 
 
+@pytest.mark.parametrize("max_grad_norm", [1e-4, math.inf])
+def test_max_grad_norm_clips_each_loss_gradient(max_grad_norm):
+    model = small_model(max_grad_norm=max_grad_norm)
+    model.learn(total_timesteps=100)
+    norms = []
+    for optimizer in (model.policy.critic_optimizer, model.policy.actor_optimizer):
+        step = optimizer.step
+
+        def recording_step(closure=None, step=step):
+            grads = [p.grad for p in model.policy.trainable_parameters() if p.grad is not None]
+            norms.append(float(th.linalg.vector_norm(th.stack([th.linalg.vector_norm(g) for g in grads]))))
+            return step(closure)
+
+        optimizer.step = recording_step
+    model.train(gradient_steps=3, batch_size=4)
+    assert len(norms) == 6  # critic and actor, three updates
+    if max_grad_norm < math.inf:
+        assert max(norms) <= max_grad_norm * (1 + 1e-4)
+    else:  # the unclipped gradients are far above the bound, so the clipped case tests something
+        assert min(norms) > 1e-3
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
@@ -239,6 +262,7 @@ def test_nan_loss_stops_before_weights_change():
         (dict(batch_size=0), "batch_size"),
         (dict(buffer_size=10, sequence_length=25), "buffer_size"),
         (dict(rho_max=0.5), "rho_max"),
+        (dict(max_grad_norm=0.0), "max_grad_norm"),
         (dict(gamma=(0.9,)), "gamma"),
     ],
 )

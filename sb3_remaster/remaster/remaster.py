@@ -78,6 +78,10 @@ class ReMASTER(OffPolicyAlgorithm):
         derives them from the policy's timescales with ``discount_k``.
     :param rho_max: Truncation of the importance ratio (16 in the original code; the paper's text
         has no truncation, ``math.inf``).
+    :param max_grad_norm: Clip the gradient of each loss (critic, actor) to this global norm before
+        its optimiser step. ``math.inf`` (default, as the original and the paper) clips nothing. Not in
+        the paper: a guard against the rare bursts of outsized updates that collapse some agents
+        (``docs/results.md``, ``examples/collapse_counterfactual.py``).
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
         (spec 6, ``--singlev``).
@@ -127,6 +131,7 @@ class ReMASTER(OffPolicyAlgorithm):
         discount_k: float = 0.16,
         gamma: float | Sequence[float] | None = None,
         rho_max: float = 16.0,
+        max_grad_norm: float = math.inf,
         single_value: bool = False,
         critic_loss_scale: float = 1.5,
         actor_loss_scale: float = 0.5,
@@ -175,6 +180,7 @@ class ReMASTER(OffPolicyAlgorithm):
         self.sequence_length = sequence_length
         self.discount_k = discount_k
         self.rho_max = rho_max
+        self.max_grad_norm = max_grad_norm
         self.single_value = single_value
         self.critic_loss_scale = critic_loss_scale
         self.actor_loss_scale = actor_loss_scale
@@ -203,6 +209,8 @@ class ReMASTER(OffPolicyAlgorithm):
             raise ValueError(f"learning_starts must be an integer >= 0, got {self.learning_starts!r}")
         if not self.rho_max >= 1.0:
             raise ValueError(f"rho_max must be >= 1 (math.inf for no truncation), got {self.rho_max}")
+        if not self.max_grad_norm > 0.0:
+            raise ValueError(f"max_grad_norm must be > 0 (math.inf for no clipping), got {self.max_grad_norm}")
         for name in ("action_noise_scale", "action_noise_floor", "action_noise_decay", "neuronal_noise_decay"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -489,6 +497,8 @@ class ReMASTER(OffPolicyAlgorithm):
         for optimizer, grads in ((policy.critic_optimizer, critic_grads), (policy.actor_optimizer, actor_grads)):
             for param, grad in zip(params, grads):
                 param.grad = grad
+            if self.max_grad_norm < math.inf:
+                th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
             optimizer.step()
         policy.zero_grad(set_to_none=True)
 
