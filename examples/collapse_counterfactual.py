@@ -280,6 +280,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--child-episodes", type=int, default=150, help="Episodes each branch runs after the fork (default: 150)")
     parser.add_argument("--out", type=Path, required=True, help="Output folder")
     parser.add_argument("--branches", type=parse_branches, default=DEFAULT_BRANCHES, help=f"Branches to fork (default {DEFAULT_BRANCHES})")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="Passed on to the rerun (as `python -m sb3_remaster.experiments run --set`)")
     parser.add_argument("--summarize", action="store_true", help="Only write summary.md of an existing --out")
     args = parser.parse_args(argv)
     if args.summarize:
@@ -292,6 +294,7 @@ def main(argv: list[str] | None = None) -> None:
     diag = instrument(args.out, args.fork_at, tuple(args.skip), args.child_episodes, args.branches)
     run_args = ["run", "--variant", args.variant, "--seed", str(args.seed), "--out", str(args.out / "run"), "--no-progress",
                 "--episodes", str(args.episodes), "--sequences", args.sequences, "--decay-episodes", str(args.decay_episodes)]
+    run_args += [item for override in args.overrides for item in ("--set", override)]
     try:
         experiments_main(run_args)
     finally:
