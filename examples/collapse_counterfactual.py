@@ -11,8 +11,10 @@ the one change each makes:
 - ``replica``: no change (checks that the branches stay identical);
 - ``skip``: the updates made between ``--skip LO HI`` env steps run as usual (same random draws)
   but their change to the weights and optimiser state is undone;
-- ``NAME:KEY=VALUE[;KEY=VALUE]``: ReMASTER arguments set from the fork on, e.g. ``rho1:rho_max=1``
-  (the importance ratio truncated at 1 instead of 16) or ``clip1:max_grad_norm=1``.
+- ``NAME:KEY=VALUE[;KEY=VALUE]``: ReMASTER arguments read at every update (``LIVE_SETTINGS``) set
+  from the fork on, e.g. ``rho1:rho_max=1`` (the importance ratio truncated at 1 instead of 16) or
+  ``clip1:max_grad_norm=1``; or ``NAME:skip=LO-HI``, the updates of another window undone (a
+  control for ``skip``).
 
 ``--branches`` lists them (default ``replica,skip,rho1:rho_max=1``).
 
@@ -37,9 +39,12 @@ from __future__ import annotations
 import argparse
 import copy
 import os
+import signal
 import sys
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -69,11 +74,14 @@ COLUMNS = (
     "skipped",  # 1 where the branch undid the update
 )
 DEFAULT_BRANCHES = "replica,skip,rho1:rho_max=1"
+#: ReMASTER arguments that are read at every update, so that setting them at the fork takes effect
+LIVE_SETTINGS = ("rho_max", "max_grad_norm", "critic_loss_scale", "actor_loss_scale", "behaviour_std_eps")
 
 
 def parse_branches(text: str) -> dict[str, dict[str, float]]:
-    """``replica,skip,rho1:rho_max=1`` -> {"replica": {}, "skip": {}, "rho1": {"rho_max": 1.0}}."""
-    branches: dict[str, dict[str, float]] = {}
+    """``replica,skip,rho1:rho_max=1`` -> {"replica": {}, "skip": {}, "rho1": {"rho_max": 1.0}};
+    ``NAME:skip=LO-HI`` undoes the updates of its own window (a control for ``--skip``)."""
+    branches: dict[str, dict[str, Any]] = {}
     for item in text.split(","):
         name, _, settings = item.partition(":")
         if name in branches or name in ("main", "run") or not name.isidentifier():
@@ -83,9 +91,19 @@ def parse_branches(text: str) -> dict[str, dict[str, float]]:
         changes = {}
         for setting in filter(None, settings.split(";")):
             key, _, value = setting.partition("=")
-            if not hasattr(ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", _init_setup_model=False), key):
-                raise argparse.ArgumentTypeError(f"branch {name!r}: {key!r} is not a ReMASTER argument")
-            changes[key] = float(value)
+            try:
+                if key == "skip":
+                    lo, hi = (int(bound) for bound in value.split("-"))
+                    changes[key] = (lo, hi)
+                elif key in LIVE_SETTINGS:
+                    changes[key] = float(value)
+                else:
+                    raise argparse.ArgumentTypeError(
+                        f"branch {name!r}: {key!r} is not one of skip, {', '.join(LIVE_SETTINGS)} (the ReMASTER "
+                        "arguments read at every update)"
+                    )
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"branch {name!r}: bad value in {setting!r}") from None
         branches[name] = changes
     return branches
 
@@ -96,6 +114,7 @@ class Diagnostics:
     def __init__(self, out: Path, branch: str) -> None:
         self.records: list[list[float]] = []
         self.optimizer_steps: list[tuple[float, float]] = []
+        self.children: dict[int, str] = {}  # pid -> branch, in the parent after the fork
         self.switch(out, branch)
 
     def switch(self, out: Path, branch: str) -> None:
@@ -115,6 +134,8 @@ def instrument(
 ) -> Diagnostics:
     diag = Diagnostics(out, "main")
     forked = [False]
+    children: dict[int, str] = {}
+    windows: list[tuple[int, int] | None] = [None]  # the window whose updates this process undoes
     child_episode_count = [0]
     heads, replay_passes, gradient_step, optimizer_step = (
         ReMASTERPolicy._heads,
@@ -144,6 +165,12 @@ def instrument(
         diag.optimizer_steps.append((grad_norm, step_norm))
         return result
 
+    def fail(message: str) -> None:
+        """End a branch that cannot go on, without touching the parent's files."""
+        (diag.dir / "error.txt").write_text(message)
+        diag.flush()
+        os._exit(1)
+
     def child_log_episode(self, row):
         with open(diag.dir / "episodes.csv", "a") as file:
             file.write(f"{row['phase_episode']},{row['timesteps']},{row['steps']},{row['return']},{row['success']}\n")
@@ -155,25 +182,50 @@ def instrument(
     def fork_branches(model: ReMASTER) -> None:
         diag.flush()
         for branch, changes in branches.items():
-            if os.fork() == 0:
+            pid = os.fork()
+            if pid:
+                children[pid] = branch
+            else:
                 diag.switch(out, branch)
-                # A branch writes only its own folder: no run files, checkpoints or TensorBoard
+                # A branch writes only its own folder: no run files, checkpoints or TensorBoard, and
+                # it leaves by os._exit (never through the runner's cleanup, which the parent owns)
+                signal.signal(signal.SIGINT, signal.SIG_DFL)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                runner.ERROR_FILE = str((diag.dir / "error.txt").resolve())
+                runner.PROGRESS_FILE = str((diag.dir / "progress.json").resolve())
+                for method in ("checkpoint", "_save_model", "_finish"):
+                    setattr(runner._Run, method, lambda *args, **kwargs: fail(
+                        f"the phase ended before --child-episodes ({child_episodes}) episodes of the branch"))
+                if branch == "skip":
+                    windows[0] = skip
                 runner.EpisodeLog.append = child_log_episode
                 runner.EpisodeLog.sync = lambda self: None
                 runner._Run.checkpoint_due = lambda self: False
                 runner._Run.write_progress = lambda self, *args, **kwargs: None
                 Logger.dump = lambda self, step=0: None
                 for key, value in changes.items():
-                    setattr(model, key, value)
+                    if key == "skip":
+                        windows[0] = value
+                    else:
+                        setattr(model, key, value)
                 model._check_arguments()
                 return
+
+    def gradient_step_guarded(self, data):
+        if diag.branch == "main":
+            return gradient_step_measured(self, data)
+        try:
+            return gradient_step_measured(self, data)
+        except BaseException:
+            fail(traceback.format_exc())
 
     def gradient_step_measured(self, data):
         if not forked[0] and self.num_timesteps >= fork_at:
             forked[0] = True
             fork_branches(self)
         diag.optimizer_steps.clear()
-        undo = diag.branch == "skip" and skip[0] <= self.num_timesteps <= skip[1]
+        window = windows[0]
+        undo = window is not None and window[0] <= self.num_timesteps <= window[1]
         if undo:
             params = self.policy.trainable_parameters()
             saved = (
@@ -219,7 +271,8 @@ def instrument(
 
     ReMASTERPolicy._heads = heads_keeping_outputs
     ReMASTER._replay_passes = replay_passes_keeping_outputs
-    ReMASTER._gradient_step = gradient_step_measured
+    ReMASTER._gradient_step = gradient_step_guarded
+    diag.children = children
     RMSpropTF.step = optimizer_step_measured
     return diag
 
@@ -289,6 +342,8 @@ def main(argv: list[str] | None = None) -> None:
         (args.out / "summary.md").write_text(text)
         print(text)
         return
+    if args.out.exists() and any(args.out.iterdir()):
+        parser.error(f"--out {args.out} is not empty: a rerun needs a fresh folder (or use --summarize)")
     if args.skip[0] < args.fork_at:
         parser.error(f"--skip LO ({args.skip[0]}) must not be before --fork-at ({args.fork_at})")
     diag = instrument(args.out, args.fork_at, tuple(args.skip), args.child_episodes, args.branches)
@@ -299,8 +354,15 @@ def main(argv: list[str] | None = None) -> None:
         experiments_main(run_args)
     finally:
         diag.flush()
-    for _ in args.branches:  # the branches end on their own after --child-episodes
-        os.wait()
+    failed = []
+    for pid, branch in diag.children.items():  # the branches end on their own after --child-episodes
+        _, status = os.waitpid(pid, 0)
+        if os.waitstatus_to_exitcode(status) != 0:
+            failed.append(f"{branch} (see {args.out / branch / 'error.txt'})")
+    if not diag.children:
+        sys.exit(f"the rerun never reached --fork-at {args.fork_at} env steps: no branches")
+    if failed:
+        sys.exit(f"branches failed: {', '.join(failed)}")
     text = summarize(args.out, args.fork_at, tuple(args.skip), list(args.branches))
     (args.out / "summary.md").write_text(text)
     print(text)

@@ -263,6 +263,7 @@ def test_max_grad_norm_clips_each_loss_gradient(max_grad_norm):
         (dict(buffer_size=10, sequence_length=25), "buffer_size"),
         (dict(rho_max=0.5), "rho_max"),
         (dict(max_grad_norm=0.0), "max_grad_norm"),
+        (dict(max_grad_norm=None), "max_grad_norm"),
         (dict(gamma=(0.9,)), "gamma"),
     ],
 )

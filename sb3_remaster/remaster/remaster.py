@@ -80,8 +80,8 @@ class ReMASTER(OffPolicyAlgorithm):
         has no truncation, ``math.inf``).
     :param max_grad_norm: Clip the gradient of each loss (critic, actor) to this global norm before
         its optimiser step. ``math.inf`` (default, as the original and the paper) clips nothing. Not in
-        the paper: a guard against the rare bursts of outsized updates that collapse some agents
-        (``docs/results.md``, ``examples/collapse_counterfactual.py``).
+        the paper: a guard against large updates like the cluster that preceded one agent's
+        collapse (``docs/results.md``, ``examples/collapse_counterfactual.py``).
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
         (spec 6, ``--singlev``).
@@ -209,7 +209,7 @@ class ReMASTER(OffPolicyAlgorithm):
             raise ValueError(f"learning_starts must be an integer >= 0, got {self.learning_starts!r}")
         if not self.rho_max >= 1.0:
             raise ValueError(f"rho_max must be >= 1 (math.inf for no truncation), got {self.rho_max}")
-        if not self.max_grad_norm > 0.0:
+        if not (isinstance(self.max_grad_norm, (int, float)) and self.max_grad_norm > 0.0):
             raise ValueError(f"max_grad_norm must be > 0 (math.inf for no clipping), got {self.max_grad_norm}")
         for name in ("action_noise_scale", "action_noise_floor", "action_noise_decay", "neuronal_noise_decay"):
             if not getattr(self, name) >= 0.0:
