@@ -80,8 +80,8 @@ class ReMASTER(OffPolicyAlgorithm):
         has no truncation, ``math.inf``).
     :param max_grad_norm: Clip the gradient of each loss (critic, actor) to this global norm before
         its optimiser step. ``math.inf`` (default, as the original and the paper) clips nothing. Not in
-        the paper: a guard against large updates like the cluster that preceded one agent's
-        collapse (``docs/results.md``, ``examples/collapse_counterfactual.py``).
+        the paper: an optional guard against outsized updates, not yet shown to prevent collapses
+        (``docs/results.md``, ``examples/collapse_counterfactual.py``).
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
         (spec 6, ``--singlev``).
