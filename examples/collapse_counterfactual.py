@@ -78,7 +78,7 @@ DEFAULT_BRANCHES = "replica,skip,rho1:rho_max=1"
 LIVE_SETTINGS = ("rho_max", "max_grad_norm", "critic_loss_scale", "actor_loss_scale", "behaviour_std_eps")
 
 
-def parse_branches(text: str) -> dict[str, dict[str, float]]:
+def parse_branches(text: str) -> dict[str, dict[str, Any]]:
     """``replica,skip,rho1:rho_max=1`` -> {"replica": {}, "skip": {}, "rho1": {"rho_max": 1.0}};
     ``NAME:skip=LO-HI`` undoes the updates of its own window (a control for ``--skip``)."""
     branches: dict[str, dict[str, Any]] = {}
@@ -129,12 +129,9 @@ class Diagnostics:
             self.records.clear()
 
 
-def instrument(
-    out: Path, fork_at: int, skip: tuple[int, int], child_episodes: int, branches: dict[str, dict[str, float]]
-) -> Diagnostics:
+def instrument(out: Path, fork_at: int, child_episodes: int, branches: dict[str, dict[str, Any]]) -> Diagnostics:
     diag = Diagnostics(out, "main")
     forked = [False]
-    children: dict[int, str] = {}
     windows: list[tuple[int, int] | None] = [None]  # the window whose updates this process undoes
     child_episode_count = [0]
     heads, replay_passes, gradient_step, optimizer_step = (
@@ -184,7 +181,7 @@ def instrument(
         for branch, changes in branches.items():
             pid = os.fork()
             if pid:
-                children[pid] = branch
+                diag.children[pid] = branch
             else:
                 diag.switch(out, branch)
                 # A branch writes only its own folder: no run files, checkpoints or TensorBoard, and
@@ -196,8 +193,6 @@ def instrument(
                 for method in ("checkpoint", "_save_model", "_finish"):
                     setattr(runner._Run, method, lambda *args, **kwargs: fail(
                         f"the phase ended before --child-episodes ({child_episodes}) episodes of the branch"))
-                if branch == "skip":
-                    windows[0] = skip
                 runner.EpisodeLog.append = child_log_episode
                 runner.EpisodeLog.sync = lambda self: None
                 runner._Run.checkpoint_due = lambda self: False
@@ -272,7 +267,6 @@ def instrument(
     ReMASTERPolicy._heads = heads_keeping_outputs
     ReMASTER._replay_passes = replay_passes_keeping_outputs
     ReMASTER._gradient_step = gradient_step_guarded
-    diag.children = children
     RMSpropTF.step = optimizer_step_measured
     return diag
 
@@ -337,16 +331,22 @@ def main(argv: list[str] | None = None) -> None:
                         help="Passed on to the rerun (as `python -m sb3_remaster.experiments run --set`)")
     parser.add_argument("--summarize", action="store_true", help="Only write summary.md of an existing --out")
     args = parser.parse_args(argv)
-    if args.summarize:
+
+    def write_summary() -> None:
         text = summarize(args.out, args.fork_at, tuple(args.skip), list(args.branches))
         (args.out / "summary.md").write_text(text)
         print(text)
+
+    if args.summarize:
+        write_summary()
         return
     if args.out.exists() and any(args.out.iterdir()):
         parser.error(f"--out {args.out} is not empty: a rerun needs a fresh folder (or use --summarize)")
     if args.skip[0] < args.fork_at:
         parser.error(f"--skip LO ({args.skip[0]}) must not be before --fork-at ({args.fork_at})")
-    diag = instrument(args.out, args.fork_at, tuple(args.skip), args.child_episodes, args.branches)
+    if "skip" in args.branches and not args.branches["skip"]:  # the built-in skip branch undoes --skip
+        args.branches["skip"] = {"skip": tuple(args.skip)}
+    diag = instrument(args.out, args.fork_at, args.child_episodes, args.branches)
     run_args = ["run", "--variant", args.variant, "--seed", str(args.seed), "--out", str(args.out / "run"), "--no-progress",
                 "--episodes", str(args.episodes), "--sequences", args.sequences, "--decay-episodes", str(args.decay_episodes)]
     run_args += [item for override in args.overrides for item in ("--set", override)]
@@ -363,9 +363,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"the rerun never reached --fork-at {args.fork_at} env steps: no branches")
     if failed:
         sys.exit(f"branches failed: {', '.join(failed)}")
-    text = summarize(args.out, args.fork_at, tuple(args.skip), list(args.branches))
-    (args.out / "summary.md").write_text(text)
-    print(text)
+    write_summary()
 
 
 if __name__ == "__main__":

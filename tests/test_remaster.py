@@ -1,6 +1,7 @@
 """ReMASTER as an SB3 algorithm: running, predicting, saving, callbacks, vec envs, logging, errors."""
 
 import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
