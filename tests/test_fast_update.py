@@ -35,10 +35,9 @@ def test_fast_gradients_equal_autograd(policy_kwargs):
     def losses(values, means):
         return (values * value_weights).pow(2).sum(), (means - mean_targets).pow(2).sum()
 
-    # _flatten casts to float32: run both in float64 by bypassing it
-    policy._flatten = lambda o: o.reshape(o.shape[0], o.shape[1], -1)
-    fast_losses, fast = policy.loss_gradients(obs, state, losses, noise=noise, fast=True)
-    ref_losses, reference = policy.loss_gradients(obs, state, losses, noise=noise, fast=False)
+    fast_losses, fast = policy.loss_gradients(obs, state, losses, noise=noise)
+    policy.fast_backward = False
+    ref_losses, reference = policy.loss_gradients(obs, state, losses, noise=noise)
     for fast_loss, ref_loss in zip(fast_losses, ref_losses):
         th.testing.assert_close(fast_loss, ref_loss)
     names = [name for name, p in policy.named_parameters() if p.requires_grad]
@@ -64,11 +63,11 @@ def test_fast_update_step_equals_reference_step():
             seed=0,
             policy_kwargs=dict(fast_backward=fast),
         )
-        assert model.policy.has_fast_backward == fast
+        assert model.policy.hand_backward == fast
         model.learn(total_timesteps=120)
         data = model.replay_buffer.sample(4)
         th.manual_seed(5)
-        model._gradient_step(data)
+        model.gradient_step(data)
         params.append(th.nn.utils.parameters_to_vector(model.policy.parameters()).detach())
     th.testing.assert_close(params[0], params[1], rtol=1e-5, atol=1e-7)
     assert not np.allclose(params[0].numpy(), 0)
@@ -90,9 +89,10 @@ def test_sequence_gradients_leave_their_inputs_alone_and_add_up(n_losses):
     together = core.sequence_gradients(x, state, outputs, output_grads)
     for g, copy in zip(output_grads, copies):
         assert th.equal(g, copy)
+    assert [g.shape[1:] for g in together] == [p.shape for p in core.parameters()]
     for k in range(n_losses):
         alone = core.sequence_gradients(x, state, outputs, [g[k : k + 1] for g in output_grads])
-        for name, grads in together.items():
-            th.testing.assert_close(grads[k], alone[name][0], rtol=1e-10, atol=1e-12)
+        for grads, grads_alone in zip(together, alone):
+            th.testing.assert_close(grads[k], grads_alone[0], rtol=1e-10, atol=1e-12)
     for g, copy in zip(output_grads, copies):
         assert th.equal(g, copy)

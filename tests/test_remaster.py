@@ -265,6 +265,10 @@ def test_max_grad_norm_clips_each_loss_gradient(max_grad_norm):
         (dict(rho_max=0.5), "rho_max"),
         (dict(max_grad_norm=0.0), "max_grad_norm"),
         (dict(max_grad_norm=None), "max_grad_norm"),
+        (dict(actor_target_clip=0.0), "actor_target_clip"),
+        (dict(actor_target_clip=None), "actor_target_clip"),
+        (dict(target_tau=0.0), "target_tau"),
+        (dict(target_tau=1.5), "target_tau"),
         (dict(gamma=(0.9,)), "gamma"),
     ],
 )
@@ -312,3 +316,85 @@ def test_episode_budget_drives_learning_rate_schedule():
     model.learn(max_episodes=4)
     # progress is updated at each step before that step's finished episode is counted
     assert model._current_progress_remaining == pytest.approx(1 - 3 / 4)
+
+
+def test_update_stats_diagnostics_are_consistent():
+    """UpdateStats: the saturation share is that of |pre-tanh| > 2 in the training pass, the grad norms
+    are those of the gradients each optimiser received (max_grad_norm off), and the hook sees them."""
+    seen = []
+
+    class Recording(ReMASTER):
+        def _on_gradient_step(self, data, targets, stats):
+            seen.append((data, targets, stats))
+
+    model = Recording("MtsrnnPolicy", "SequentialTargets-v0", policy_kwargs=dict(level_sizes=(12, 6), noise_std=0.0),
+                      seed=0, **SMALL)
+    model.learn(total_timesteps=100)
+    data = model.replay_buffer.sample(4)
+    # The training pass's pre-activations, computed independently (noise is off)
+    with th.no_grad():
+        outputs, _ = model.policy.core(model.policy.flatten_observations(data.observations), data.initial_states)
+        pre = model.policy.action_head(outputs[0])
+        targets = model.compute_targets(data)
+        means = th.tanh(pre)
+    live = data.mask.bool()
+    expected_saturation = [(pre[..., d].abs() > 2)[live].float().mean().item() for d in range(pre.shape[-1])]
+    expected_distance = (targets.means - means).abs()[live].mean().item()
+    n_before = len(seen)
+    stats = model.gradient_step(data)
+    assert len(seen) == n_before + 1 and seen[-1][2] is stats
+    np.testing.assert_allclose(stats.mean_saturation.numpy(), expected_saturation, atol=1e-6)
+    np.testing.assert_allclose(stats.actor_target_distance.item(), expected_distance, rtol=1e-4)
+    assert stats.critic_grad_norm.item() > 0 and stats.actor_grad_norm.item() > 0
+    assert stats.value_losses.shape == (2,)
+
+
+def test_gradient_norms_are_measured_before_clipping():
+    model = small_model(max_grad_norm=1e-6)
+    model.learn(total_timesteps=100)
+    stats = model.gradient_step(model.replay_buffer.sample(4))
+    assert stats.critic_grad_norm.item() > 1e-3  # the unclipped norm, far above the bound
+
+
+def test_actor_target_clip_bounds_the_mean_targets():
+    model = small_model(actor_target_clip=0.5)
+    model.learn(total_timesteps=100)
+    data = model.replay_buffer.sample(4)
+    data = data._replace(rewards=data.rewards + 100.0)  # large TD errors: unclipped targets go far out
+    targets = model.compute_targets(data)
+    assert targets.means.abs().max().item() == pytest.approx(0.5)
+    model.actor_target_clip = math.inf
+    assert model.compute_targets(data).means.abs().max().item() > 1.0
+
+
+def test_target_network_follows_by_polyak_average(tmp_path):
+    assert small_model().target_policy is None  # the default trains against the online network
+    model = small_model(target_tau=0.25)
+    model.learn(total_timesteps=100)
+    flat = th.nn.utils.parameters_to_vector
+    online_before = flat(model.policy.parameters()).detach().clone()
+    target_before = flat(model.target_policy.parameters()).detach().clone()
+    assert not th.equal(online_before, target_before)  # trained online, target behind
+    model.gradient_step(model.replay_buffer.sample(4))
+    online_after = flat(model.policy.parameters()).detach()
+    th.testing.assert_close(flat(model.target_policy.parameters()), 0.25 * online_after + 0.75 * target_before)
+    # The targets come from the target network: equal to a policy holding its weights
+    data = model.replay_buffer.sample(4)
+    noise = [None, None]
+    targets = model.compute_targets(data, noise)
+    model.save(tmp_path / "model")
+    loaded = ReMASTER.load(tmp_path / "model")
+    th.testing.assert_close(flat(loaded.target_policy.parameters()), flat(model.target_policy.parameters()))
+    loaded.policy.load_state_dict(model.target_policy.state_dict())
+    loaded.target_tau, loaded.target_policy = 1.0, None
+    loaded.policy.core.noise_multiplier = 0.0
+    model.target_policy.core.noise_multiplier = 0.0
+    th.testing.assert_close(loaded.compute_targets(data).values, model.compute_targets(data).values)
+    assert targets.values.shape == (2, 8, 4)
+
+
+def test_out_of_bounds_actions_are_logged():
+    model = small_model(action_noise_scale=5.0)  # wide noise: many executed actions beyond +-1
+    model.learn(total_timesteps=100)
+    logged = model.logger.name_to_value.get("rollout/actions_out_of_bounds")
+    assert logged is not None and 0.2 < logged <= 1.0

@@ -18,6 +18,12 @@ EXPECTED_KEYS = {
     "train/rho_clipped_fraction",
     "train/action_noise",
     "train/neuronal_noise",
+    "train/critic_grad_norm",
+    "train/actor_grad_norm",
+    "train/mean_saturation_dim_0",
+    "train/mean_saturation_dim_1",
+    "train/actor_target_distance",
+    "rollout/actions_out_of_bounds",
     "time/fps",
 }
 

@@ -6,9 +6,13 @@ and the algorithm never depend on which one is used:
 - ``level_sizes``: units per level (the value heads attach to each level, the policy to level 1);
 - ``timescales``: one tau per level (the algorithm derives each level's discount from it);
 - ``state_sizes``: sizes of the tensors of the recurrent state (a tuple, see ``RNNState``);
+- ``state_names``: the name of each of those tensors (``named_state`` maps a state to them), so
+  that nothing outside the core depends on the tuple's layout;
 - ``initial_state(batch_size)``: zeros, the state at every episode start;
 - ``forward(x, state, deterministic, noise)``: run a time-major sequence, return every level's
-  output at every step and the final state.
+  output at every step and the final state;
+- ``has_sequence_gradients`` / ``sequence_gradients``: a hand-written backward through the
+  recurrence, where the core has one (the policy uses it instead of autograd).
 """
 
 import math
@@ -26,6 +30,10 @@ class RecurrentCore(nn.Module):
     level_sizes: tuple[int, ...]
     timescales: tuple[float, ...]
     state_sizes: tuple[int, ...]
+    #: Name of each state tensor: ``("c_1", "u_1", ..., "c_L", "u_L")`` or ``("h", "c")``.
+    state_names: tuple[str, ...]
+    #: Whether ``sequence_gradients`` is implemented (a backward by hand instead of autograd).
+    has_sequence_gradients: bool = False
     #: Multiplies every level's neuronal noise std; the algorithm anneals it per episode.
     noise_multiplier: float = 1.0
 
@@ -36,9 +44,39 @@ class RecurrentCore(nn.Module):
     def initial_state(self, batch_size: int, device: th.device | str = "cpu") -> RNNState:
         return tuple(th.zeros(batch_size, size, device=device) for size in self.state_sizes)
 
+    def named_state(self, state: RNNState) -> dict[str, th.Tensor]:
+        """The state's tensors by name (``state_names``)."""
+        if len(state) != len(self.state_names):
+            raise ValueError(f"state must have {len(self.state_names)} tensors {self.state_names}, got {len(state)}")
+        return dict(zip(self.state_names, state))
+
+    def state_from_named(self, named: dict[str, th.Tensor]) -> RNNState:
+        """The inverse of ``named_state``."""
+        return tuple(named[name] for name in self.state_names)
+
+    def level_output_state_names(self) -> tuple[str, ...]:
+        """Per level, the name of the state tensor that is the level's output (c_l, or h)."""
+        raise NotImplementedError
+
     def draw_noise(self, seq_len: int, batch_size: int, device: th.device | str = "cpu") -> list[th.Tensor | None]:
         """Standard-normal neuronal noise for a pass, per level (None where the level has none)."""
         return [None] * self.n_levels
+
+    def sequence_gradients(
+        self, x: th.Tensor, state: RNNState, outputs: Sequence[th.Tensor], output_grads: Sequence[th.Tensor]
+    ) -> list[th.Tensor]:
+        """
+        Backpropagation through time by hand for K losses at once (cores with
+        ``has_sequence_gradients``).
+
+        :param x: The observations of the forward pass, (seq_len, batch, input_dim).
+        :param state: Its initial state.
+        :param outputs: Its outputs per level, each (seq_len, batch, size_l), with the same noise.
+        :param output_grads: Per level, dLoss_k/doutput_l for each loss k: (K, seq_len, batch, size_l).
+        :return: The gradients of the K losses, (K, *param.shape), for each parameter of
+            ``self.parameters()`` in that order.
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no hand-written backward; use autograd")
 
     def forward(
         self,
@@ -72,6 +110,8 @@ class MTSRNN(RecurrentCore):
     :param weight_init_range: Recurrent and inter-level weights start uniform in +-this value.
     """
 
+    has_sequence_gradients = True
+
     def __init__(
         self,
         input_dim: int,
@@ -102,6 +142,7 @@ class MTSRNN(RecurrentCore):
         self.timescales = timescales
         self.noise_std = noise_std
         self.state_sizes = tuple(size for size in level_sizes for _ in ("c", "u"))
+        self.state_names = tuple(f"{part}_{level + 1}" for level in range(len(level_sizes)) for part in ("c", "u"))
         self._leaks = tuple(1.0 / tau for tau in timescales)
 
         n_levels = len(level_sizes)
@@ -126,6 +167,9 @@ class MTSRNN(RecurrentCore):
         nn.init.trunc_normal_(self.input_weight, std=input_weight_std, a=-2 * input_weight_std, b=2 * input_weight_std)
         for weight in (*self.recurrent_weights, *self.bottom_up_weights, *self.top_down_weights):
             nn.init.uniform_(weight, -weight_init_range, weight_init_range)
+
+    def level_output_state_names(self) -> tuple[str, ...]:
+        return tuple(f"c_{level + 1}" for level in range(self.n_levels))
 
     def draw_noise(self, seq_len: int, batch_size: int, device: th.device | str = "cpu") -> list[th.Tensor | None]:
         return [
@@ -202,7 +246,7 @@ class MTSRNN(RecurrentCore):
     @th.no_grad()
     def sequence_gradients(
         self, x: th.Tensor, state: RNNState, outputs: Sequence[th.Tensor], output_grads: Sequence[th.Tensor]
-    ) -> dict[str, th.Tensor]:
+    ) -> list[th.Tensor]:
         """
         Backpropagation through time by hand, for several losses at once: the parameter gradients
         of K losses given each loss's gradient with respect to every level's outputs. One reverse
@@ -215,7 +259,8 @@ class MTSRNN(RecurrentCore):
         :param state: Its initial state.
         :param outputs: Its outputs c per level, each (seq_len, batch, size_l), with the same noise.
         :param output_grads: Per level, dLoss_k/dc_l for each loss k: (K, seq_len, batch, size_l).
-        :return: Parameter name -> gradients of the K losses, (K, *param.shape).
+        :return: The gradients of the K losses, (K, *param.shape), for each parameter of
+            ``self.parameters()`` in that order.
         """
         seq_len, batch_size = x.shape[:2]
         n_losses = output_grads[0].shape[0]
@@ -276,7 +321,7 @@ class MTSRNN(RecurrentCore):
                 grads[f"top_down_weights.{l}"] = th.matmul(previous_outputs[l + 1].t(), grad_drive)
             if l == 0:
                 grads["input_weight"] = th.matmul(flat(x).t(), grad_drive)
-        return grads
+        return [grads[name] for name, _ in self.named_parameters()]
 
 
 class LSTMCore(RecurrentCore):
@@ -300,6 +345,7 @@ class LSTMCore(RecurrentCore):
         self.level_sizes = (int(hidden_size),)
         self.timescales = (float(timescale),)
         self.state_sizes = (int(hidden_size), int(hidden_size))
+        self.state_names = ("h", "c")
         self.lstm = nn.LSTM(input_dim, hidden_size)
         # PyTorch gate order is (input, forget, cell, output); TF1 initialises the joint kernel
         # [(input + hidden) x 4 hidden] Glorot-uniform.
@@ -313,6 +359,9 @@ class LSTMCore(RecurrentCore):
         # TF's cell has one bias vector; PyTorch's second one stays at zero, so that RMSProp does not
         # step the bias twice (26,628 trainable parameters, as the original)
         self.lstm.bias_ih_l0.requires_grad_(False)
+
+    def level_output_state_names(self) -> tuple[str, ...]:
+        return ("h",)
 
     def forward(
         self,

@@ -33,3 +33,26 @@ class TrainingTargets(NamedTuple):
     means: th.Tensor  # (seq_len, n_seq, action_dim): mu + rho * delta_1 * (a - mu) / (2 sigma^2)
     rho: th.Tensor  # (seq_len, n_seq): truncated importance ratio
     rho_clipped: th.Tensor  # (seq_len, n_seq): True where the ratio hit rho_max
+
+
+class ReplayOutputs(NamedTuple):
+    """What the no-grad replay passes of a batch of windows give (``ReMASTERPolicy.replay``)."""
+
+    values: th.Tensor  # (n_levels, seq_len, n_seq): V(s_t), pass A
+    next_values: th.Tensor  # (n_levels, seq_len, n_seq): V(s_t+1), pass B
+    means: th.Tensor  # (seq_len, n_seq, action_dim): policy mean at s_t, pass A
+    training_outputs: tuple[th.Tensor, ...] | None  # per level (seq_len, n_seq, size_l): the training pass
+
+
+class UpdateStats(NamedTuple):
+    """Statistics of one gradient step (``ReMASTER.gradient_step``); 0-d tensors unless noted."""
+
+    critic_loss: th.Tensor
+    actor_loss: th.Tensor
+    rho_mean: th.Tensor  # mean truncated importance ratio over live entries
+    rho_clipped_fraction: th.Tensor  # share of live entries where the ratio hit rho_max
+    value_losses: th.Tensor  # (n_levels,): mean squared TD target error per level over live entries
+    critic_grad_norm: th.Tensor  # global L2 norm of the critic loss's gradient, before any clipping
+    actor_grad_norm: th.Tensor  # same for the actor loss
+    mean_saturation: th.Tensor  # (action_dim,): share of live entries with |pre-tanh mean| > 2, training pass
+    actor_target_distance: th.Tensor  # mean |actor target - mean| over live entries and action dims

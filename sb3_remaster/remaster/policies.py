@@ -13,7 +13,7 @@ from torch.nn import functional as F
 
 from sb3_remaster.common.optim import RMSpropTF
 from sb3_remaster.common.recurrent_cores import LSTMCore, MTSRNN, RecurrentCore
-from sb3_remaster.common.type_aliases import RNNState
+from sb3_remaster.common.type_aliases import ReplayOutputs, RNNState
 
 RNN_TYPES = ("mtsrnn", "lstm")
 
@@ -43,8 +43,9 @@ class ReMASTERPolicy(BasePolicy):
     :param optimizer_class: Optimiser of both losses. Default: ``RMSpropTF``, TF1's RMSProp (mean
         square starts at 1) on PyTorch's multi-tensor kernels.
     :param optimizer_kwargs: Extra arguments of the optimiser. Default ``alpha=0.99, eps=1e-10``.
-    :param fast_backward: Differentiate the MTSRNN's recurrence by hand in updates (same gradients
-        as autograd, several times faster); False uses autograd, the reference.
+    :param fast_backward: Differentiate the recurrence by hand in updates where the core can
+        (``RecurrentCore.has_sequence_gradients``: the MTSRNN; same gradients as autograd, several
+        times faster); False uses autograd, the reference.
     :param normalize_images: Unused (observations are vectors); kept for SB3's ``BasePolicy.load``.
     """
 
@@ -165,20 +166,72 @@ class ReMASTERPolicy(BasePolicy):
             [-1, 1], and the final state.
         """
         level_outputs, final_state = self.core(
-            self._flatten(observations), state, deterministic=deterministic, noise=noise, **core_kwargs
+            self.flatten_observations(observations), state, deterministic=deterministic, noise=noise, **core_kwargs
         )
-        values, means = self._heads(level_outputs)
+        values, means = self.heads(level_outputs)
         return values, means, final_state
 
-    @staticmethod
-    def _flatten(observations: th.Tensor) -> th.Tensor:
+    def flatten_observations(self, observations: th.Tensor) -> th.Tensor:
+        """(seq_len, batch, *obs_shape) -> (seq_len, batch, obs_dim), in the parameters' dtype."""
         seq_len, batch_size = observations.shape[:2]
-        return observations.reshape(seq_len, batch_size, -1).float()
+        return observations.reshape(seq_len, batch_size, -1).to(self.action_head.weight.dtype)
 
-    def _heads(self, level_outputs: Sequence[th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
-        """Values (n_levels, seq_len, batch) and action means (seq_len, batch, action_dim)."""
+    def heads(self, level_outputs: Sequence[th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The value heads and the policy head on the core's outputs.
+
+        :param level_outputs: Per level, (seq_len, batch, size_l).
+        :return: Values (n_levels, seq_len, batch) and action means (seq_len, batch, action_dim) in [-1, 1].
+        """
         values = th.stack([head(output).squeeze(-1) for head, output in zip(self.value_heads, level_outputs)])
         return values, th.tanh(self.action_head(level_outputs[0]))
+
+    @th.no_grad()
+    def replay(
+        self,
+        observations: th.Tensor,
+        next_observations: th.Tensor,
+        initial_states: RNNState,
+        noise: Sequence[th.Tensor | None] | None = None,
+        with_training_pass: bool = False,
+    ) -> ReplayOutputs:
+        """
+        The no-grad passes of an update over a batch of windows, as one pass of the core over
+        L + 1 steps from each window's initial state, in column blocks of n_seq, each block with its
+        own neuronal noise: pass A over the window's observations (then its last next observation)
+        gives V(s_t) and the means; pass B over its first observation and then the next
+        observations gives V(s_t+1). The original instead starts pass B from the stored state after
+        the window's first step (stale, from the network that acted); ours recomputes that step
+        with the current weights, so the two differ on every window, also at an episode start.
+        With ``with_training_pass`` a third block runs the window itself, whose level outputs then
+        feed the hand-written backward (``loss_gradients(..., level_outputs=...)``).
+
+        :param observations: (seq_len, n_seq, *obs_shape)
+        :param next_observations: (seq_len, n_seq, *obs_shape)
+        :param initial_states: The windows' initial states, each (n_seq, size_i).
+        :param noise: Optional standard-normal neuronal noise per level, (seq_len + 1, n_blocks * n_seq, size_l).
+        :param with_training_pass: Also run the training pass.
+        """
+        n_seq = observations.shape[1]
+        inputs_a = th.cat([observations, next_observations[-1:]], dim=0)
+        inputs_b = th.cat([observations[:1], next_observations], dim=0)
+        blocks = [inputs_a, inputs_b, inputs_a] if with_training_pass else [inputs_a, inputs_b]
+        x = self.flatten_observations(th.cat(blocks, dim=1))  # (seq_len + 1, n_blocks * n_seq, obs_dim)
+        state = tuple(th.cat([s] * len(blocks), dim=0) for s in initial_states)
+        level_outputs, _ = self.core(x, state, noise=noise)
+        values_all, means_all = self.heads([output[:, : 2 * n_seq] for output in level_outputs])
+        training_outputs = tuple(output[:-1, 2 * n_seq :] for output in level_outputs) if with_training_pass else None
+        return ReplayOutputs(
+            values=values_all[:, :-1, :n_seq],
+            next_values=values_all[:, 1:, n_seq:],
+            means=means_all[:-1, :n_seq],
+            training_outputs=training_outputs,
+        )
+
+    @property
+    def hand_backward(self) -> bool:
+        """Whether updates differentiate the recurrence by hand (``fast_backward`` and a core that can)."""
+        return self.fast_backward and self.core.has_sequence_gradients
 
     def loss_gradients(
         self,
@@ -186,27 +239,30 @@ class ReMASTERPolicy(BasePolicy):
         state: RNNState,
         losses_fn: Callable[[th.Tensor, th.Tensor], Sequence[th.Tensor]],
         noise: Sequence[th.Tensor | None] | None = None,
-        fast: bool = True,
+        level_outputs: Sequence[th.Tensor] | None = None,
     ) -> tuple[list[th.Tensor], list[list[th.Tensor | None]]]:
         """
         Run one training pass over a window and return the gradient of each of several losses
         separately, with respect to every trainable parameter (ReMASTER's two optimisers each
         need their own loss's gradient, both from the same pass).
 
-        For the MTSRNN the recurrence is differentiated by hand (``MTSRNN.sequence_gradients``),
-        with autograd only for the heads and the losses; ``fast=False`` uses autograd throughout
-        (the reference; the LSTM always does).
+        With ``hand_backward`` the recurrence is differentiated by the core's
+        ``sequence_gradients``, with autograd only for the heads and the losses; otherwise autograd
+        runs throughout (the reference).
 
         :param observations: (seq_len, batch, *obs_shape)
         :param state: Initial state of the window.
         :param losses_fn: Maps (values, means) of ``forward_sequence`` to the K losses.
         :param noise: Optional standard-normal neuronal noise per level (see ``MTSRNN.forward``).
-        :param fast: Use the hand-written backward where the core has one.
+        :param level_outputs: The core's outputs of this pass, already computed without gradient
+            (``replay(..., with_training_pass=True)``); only with ``hand_backward``.
         :return: The K losses (detached) and, per loss, the gradients in the order of
             ``trainable_parameters()`` (None where a parameter does not affect that loss).
         """
         params = self.trainable_parameters()
-        if not (fast and isinstance(self.core, MTSRNN)):
+        if not self.hand_backward:
+            if level_outputs is not None:
+                raise ValueError("level_outputs can only be given to a policy with hand_backward")
             values, means, _ = self.forward_sequence(observations, state, noise=noise)
             losses = list(losses_fn(values, means))
             grads = [
@@ -215,47 +271,29 @@ class ReMASTERPolicy(BasePolicy):
             ]
             return [loss.detach() for loss in losses], grads
 
-        x = self._flatten(observations)
-        with th.no_grad():
-            level_outputs, _ = self.core(x, state, noise=noise)
-        return self.gradients_from_outputs(x, state, level_outputs, losses_fn)
-
-    @property
-    def has_fast_backward(self) -> bool:
-        """Whether updates differentiate the recurrence by hand (``gradients_from_outputs``)."""
-        return self.fast_backward and isinstance(self.core, MTSRNN)
-
-    def gradients_from_outputs(
-        self,
-        x: th.Tensor,
-        state: RNNState,
-        level_outputs: Sequence[th.Tensor],
-        losses_fn: Callable[[th.Tensor, th.Tensor], Sequence[th.Tensor]],
-    ) -> tuple[list[th.Tensor], list[list[th.Tensor | None]]]:
-        """
-        The second half of the fast ``loss_gradients``: from the outputs of a (no-grad) MTSRNN pass
-        over the flattened observations ``x``, the gradients of each loss: autograd through the heads
-        and the losses, then ``MTSRNN.sequence_gradients`` through the recurrence.
-        """
-        assert isinstance(self.core, MTSRNN)
-        params = self.trainable_parameters()
+        x = self.flatten_observations(observations)
+        if level_outputs is None:
+            with th.no_grad():
+                level_outputs, _ = self.core(x, state, noise=noise)
+        # Autograd through the heads and the losses, from the outputs on
         outputs = [output.detach().requires_grad_() for output in level_outputs]
-        values, means = self._heads(outputs)
+        values, means = self.heads(outputs)
         losses = list(losses_fn(values, means))
-        core_params = {id(p): name for name, p in self.core.named_parameters()}
-        head_params = [p for p in params if id(p) not in core_params]
+        core_params = list(self.core.parameters())
+        core_index = {id(p): i for i, p in enumerate(core_params)}
+        head_params = [p for p in params if id(p) not in core_index]
         head_grads, output_grads = [], []
         for k, loss in enumerate(losses):
             grads = th.autograd.grad(loss, head_params + outputs, retain_graph=k < len(losses) - 1, allow_unused=True)
             head_grads.append(grads[: len(head_params)])
             output_grads.append([th.zeros_like(o) if g is None else g for o, g in zip(outputs, grads[len(head_params) :])])
-        # per level: (K, seq_len, batch, size_l)
+        # Then the core's backward through the recurrence; per level: (K, seq_len, batch, size_l)
         stacked = [th.stack([per_loss[level] for per_loss in output_grads]) for level in range(len(outputs))]
         core_grads = self.core.sequence_gradients(x, state, level_outputs, stacked)
         result: list[list[th.Tensor | None]] = []
         for k in range(len(losses)):
             by_head = iter(head_grads[k])
-            result.append([core_grads[core_params[id(p)]][k] if id(p) in core_params else next(by_head) for p in params])
+            result.append([core_grads[core_index[id(p)]][k] if id(p) in core_index else next(by_head) for p in params])
         return [loss.detach() for loss in losses], result
 
     def trainable_parameters(self) -> list[th.nn.Parameter]:

@@ -15,11 +15,17 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from tqdm.rich import tqdm
-from stable_baselines3.common.utils import FloatSchedule, update_learning_rate
+from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
 
 from sb3_remaster.common.buffers import SequenceReplayBuffer
 from sb3_remaster.common.noise import AnnealedOUNoise
-from sb3_remaster.common.type_aliases import RNNState, SequenceReplayBufferSamples, TrainingTargets
+from sb3_remaster.common.type_aliases import (
+    ReplayOutputs,
+    RNNState,
+    SequenceReplayBufferSamples,
+    TrainingTargets,
+    UpdateStats,
+)
 from sb3_remaster.remaster.policies import MtsrnnPolicy, ReMASTERPolicy
 
 SelfReMASTER = TypeVar("SelfReMASTER", bound="ReMASTER")
@@ -82,6 +88,14 @@ class ReMASTER(OffPolicyAlgorithm):
         its optimiser step. ``math.inf`` (default, as the original and the paper) clips nothing. Not in
         the paper: an optional guard against outsized updates, not yet shown to prevent collapses
         (``docs/results.md``, ``examples/collapse_counterfactual.py``).
+    :param actor_target_clip: Clip the actor's regression targets for the policy mean (in the
+        tanh space of ``[-1, 1]``, before the loss) to ``+-actor_target_clip``. ``math.inf``
+        (default, as the original and the paper) clips nothing; 1.0 keeps them inside the action
+        range, which the tanh mean can approach but never reach. Not in the paper.
+    :param target_tau: Polyak coefficient of a target network for the two target passes (SB3's
+        ``tau`` convention: ``target = tau * online + (1 - tau) * target`` after every gradient
+        step). 1.0 (default, as the original and the paper) uses the network being trained; e.g.
+        0.005 keeps a slowly following copy. Not in the paper.
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
         (spec 6, ``--singlev``).
@@ -132,6 +146,8 @@ class ReMASTER(OffPolicyAlgorithm):
         gamma: float | Sequence[float] | None = None,
         rho_max: float = 16.0,
         max_grad_norm: float = math.inf,
+        actor_target_clip: float = math.inf,
+        target_tau: float = 1.0,
         single_value: bool = False,
         critic_loss_scale: float = 1.5,
         actor_loss_scale: float = 0.5,
@@ -181,6 +197,8 @@ class ReMASTER(OffPolicyAlgorithm):
         self.discount_k = discount_k
         self.rho_max = rho_max
         self.max_grad_norm = max_grad_norm
+        self.actor_target_clip = actor_target_clip
+        self.target_tau = target_tau
         self.single_value = single_value
         self.critic_loss_scale = critic_loss_scale
         self.actor_loss_scale = actor_loss_scale
@@ -211,6 +229,12 @@ class ReMASTER(OffPolicyAlgorithm):
             raise ValueError(f"rho_max must be >= 1 (math.inf for no truncation), got {self.rho_max}")
         if not (isinstance(self.max_grad_norm, (int, float)) and self.max_grad_norm > 0.0):
             raise ValueError(f"max_grad_norm must be > 0 (math.inf for no clipping), got {self.max_grad_norm}")
+        if not (isinstance(self.actor_target_clip, (int, float)) and self.actor_target_clip > 0.0):
+            raise ValueError(
+                f"actor_target_clip must be > 0 (math.inf for no clipping), got {self.actor_target_clip}"
+            )
+        if not (isinstance(self.target_tau, (int, float)) and 0.0 < self.target_tau <= 1.0):
+            raise ValueError(f"target_tau must be in (0, 1] (1.0: no target network), got {self.target_tau}")
         for name in ("action_noise_scale", "action_noise_floor", "action_noise_decay", "neuronal_noise_decay"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -228,6 +252,15 @@ class ReMASTER(OffPolicyAlgorithm):
             self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
         )
         self.policy = self.policy.to(self.device)
+        # The target network of the target passes, only where one is asked for (target_tau < 1)
+        self.target_policy: ReMASTERPolicy | None = None
+        if self.target_tau < 1.0:
+            self.target_policy = self.policy_class(  # type: ignore[assignment]
+                self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
+            ).to(self.device)
+            self.target_policy.load_state_dict(self.policy.state_dict())
+            self.target_policy.set_training_mode(False)
+            self.target_policy.requires_grad_(False)
         if self.replay_buffer is None:
             self.replay_buffer = SequenceReplayBuffer(
                 self.buffer_size,
@@ -246,6 +279,8 @@ class ReMASTER(OffPolicyAlgorithm):
             self.n_envs, int(np.prod(self.action_space.shape)), self.ou_theta, self.ou_clip, self._noise_rng
         )
         self._rollout_state: RNNState = self.policy.initial_state(self.n_envs)
+        # Executed action components outside [-1, 1] (scaled), counted between two train() logs
+        self._out_of_bounds = np.zeros(2, dtype=np.int64)  # [outside, all]
         self._apply_noise_schedules()
 
     def _resolve_gammas(self) -> tuple[float, ...]:
@@ -284,6 +319,8 @@ class ReMASTER(OffPolicyAlgorithm):
         multiplier, amplitude = self.neuronal_noise_multiplier, self.action_noise_amplitude
         if self.policy.core.noise_multiplier != multiplier:
             self.policy.core.noise_multiplier = multiplier
+            if self.target_policy is not None:
+                self.target_policy.core.noise_multiplier = multiplier
         if self.policy.action_std != amplitude:
             self.policy.action_std = amplitude
 
@@ -324,6 +361,7 @@ class ReMASTER(OffPolicyAlgorithm):
         amplitude = self.action_noise_amplitude
         noise = self._ou_noise(amplitude, episode_starts)
         scaled_action = mean + noise
+        self._out_of_bounds += (int(np.count_nonzero(np.abs(scaled_action) > 1.0)), scaled_action.size)
         self._behaviour_log_prob = gaussian_log_prob(noise, amplitude + self.behaviour_std_eps)
         return self.policy.unscale_action(scaled_action), scaled_action
 
@@ -381,64 +419,68 @@ class ReMASTER(OffPolicyAlgorithm):
         stats = []
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            stats.append(self._gradient_step(data))
+            stats.append(self.gradient_step(data))
             self._n_updates += 1
-        mean_stats = th.stack(stats).mean(0).tolist()
-        n_levels = len(self.level_gammas)
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/critic_loss", mean_stats[0])
-        self.logger.record("train/actor_loss", mean_stats[1])
-        self.logger.record("train/rho_mean", mean_stats[2])
-        self.logger.record("train/rho_clipped_fraction", mean_stats[3])
-        for level in range(n_levels):
-            self.logger.record(f"train/value_loss_level_{level + 1}", mean_stats[4 + level])
-        self.logger.record("train/action_noise", self.action_noise_amplitude)
-        self.logger.record("train/neuronal_noise", self.neuronal_noise_multiplier)
+        # Means over this call's gradient steps; each TensorBoard dump holds the last call's
+        mean = UpdateStats(*(th.stack(values).mean(0) for values in zip(*stats)))
+        record = self.logger.record
+        record("train/n_updates", self._n_updates, exclude="tensorboard")
+        record("train/critic_loss", mean.critic_loss.item())
+        record("train/actor_loss", mean.actor_loss.item())
+        record("train/rho_mean", mean.rho_mean.item())
+        record("train/rho_clipped_fraction", mean.rho_clipped_fraction.item())
+        for level, loss in enumerate(mean.value_losses.tolist()):
+            record(f"train/value_loss_level_{level + 1}", loss)
+        record("train/critic_grad_norm", mean.critic_grad_norm.item())
+        record("train/actor_grad_norm", mean.actor_grad_norm.item())
+        for dim, share in enumerate(mean.mean_saturation.tolist()):
+            record(f"train/mean_saturation_dim_{dim}", share)
+        record("train/actor_target_distance", mean.actor_target_distance.item())
+        record("train/action_noise", self.action_noise_amplitude)
+        record("train/neuronal_noise", self.neuronal_noise_multiplier)
+        outside, total = self._out_of_bounds
+        if total:
+            # Since the previous train() (one rollout of train_freq steps, the warm-up after a restart)
+            record("rollout/actions_out_of_bounds", outside / total)
+            self._out_of_bounds[:] = 0
 
     def compute_targets(
         self, data: SequenceReplayBufferSamples, noise: Sequence[th.Tensor | None] | None = None
     ) -> TrainingTargets:
         """
-        Critic and actor targets of a batch of windows, from two extra passes with their own
-        neuronal noise, as the original: pass A gives V(s_t) and the mean, pass B gives V(s_t+1).
+        Critic and actor targets of a batch of windows, from the two no-grad target passes of
+        ``ReMASTERPolicy.replay`` (the target network's if there is one), each with its own
+        neuronal noise: pass A gives V(s_t) and the mean, pass B gives V(s_t+1).
 
         :param data: Windows from the replay buffer.
         :param noise: Optional standard-normal neuronal noise per level, (seq_len + 1, 2 * n_seq, size).
         :return: The targets and the importance ratios.
         """
-        return self._replay_passes(data, noise, with_training_pass=False)[0]
+        network = self.policy if self.target_policy is None else self.target_policy
+        replay = network.replay(data.observations, data.next_observations, data.initial_states, noise)
+        return self.targets_from_replay(data, replay)
 
     @th.no_grad()
-    def _replay_passes(
-        self, data: SequenceReplayBufferSamples, noise: Sequence[th.Tensor | None] | None, with_training_pass: bool
-    ) -> tuple[TrainingTargets, tuple[th.Tensor, ...] | None]:
+    def targets_from_replay(self, data: SequenceReplayBufferSamples, replay: ReplayOutputs) -> TrainingTargets:
         """
-        One no-grad pass of the core over the windows, L + 1 steps from each window's initial state,
-        in column blocks of n_seq: pass A over the window's observations, pass B over its first
-        observation and then the next observations (for windows at an episode start exactly the
-        original's pass B; elsewhere the original starts B one step later, from the stale stored
-        state after the first step), and optionally the training pass over the window (its outputs
-        then feed the hand-written backward). Each block has its own noise.
+        The update's targets from the values and means of the replay passes (spec 3.2, 3.3).
 
-        :return: The targets, and the training pass's level outputs (seq_len, n_seq, size) or None.
+        Per level l, the one-step TD error ``delta_l = r + gamma_l (1 - done) V_l(s_t+1) - V_l(s_t)``
+        (time-outs have done = 0 and bootstrap), the critic target ``V_l + rho delta_l`` with the
+        importance ratio ``rho = pi(a|s) / mu(a|s)`` of the current over the behaviour policy,
+        truncated at ``rho_max``, and the actor target, a step of ``rho delta_1 grad log pi`` on
+        the mean: ``mean + rho delta_1 (a - mean) / (2 sigma^2)``, clipped to ``actor_target_clip``.
+
+        :param data: The windows.
+        :param replay: The target passes over them.
         """
-        policy = self.policy
-        n_seq = data.mask.shape[1]
         n_levels = len(self.level_gammas)
+        values, next_values, means = replay.values, replay.next_values, replay.means
         behaviour_std = self.action_noise_amplitude + self.behaviour_std_eps
-        inputs_a = th.cat([data.observations, data.next_observations[-1:]], dim=0)
-        inputs_b = th.cat([data.observations[:1], data.next_observations], dim=0)
-        blocks = [inputs_a, inputs_b, inputs_a] if with_training_pass else [inputs_a, inputs_b]
-        x = policy._flatten(th.cat(blocks, dim=1))  # (seq_len + 1, n_blocks * n_seq, obs_dim)
-        state = tuple(th.cat([s] * len(blocks), dim=0) for s in data.initial_states)
-        level_outputs, _ = policy.core(x, state, noise=noise)
-        values_all, means_all = policy._heads([output[:, : 2 * n_seq] for output in level_outputs])
-        values, next_values = values_all[:, :-1, :n_seq], values_all[:, 1:, n_seq:]
-        means = means_all[:-1, :n_seq]
         # Importance ratio of the current over the behaviour policy, truncated at rho_max
         log_ratio = gaussian_log_prob(data.actions - means, behaviour_std) - data.behaviour_log_probs
         rho = th.exp(th.clamp(log_ratio, max=math.log(self.rho_max)))
-        gammas = th.tensor(self.level_gammas, device=self.device).view(n_levels, 1, 1)
+        gammas = th.tensor(self.level_gammas, device=values.device, dtype=values.dtype).view(n_levels, 1, 1)
         # One-step TD error per level, (n_levels, seq_len, n_seq); time-outs bootstrap (done = 0)
         td_errors = data.rewards + gammas * (1.0 - data.dones) * next_values - values
         value_targets = values + rho * td_errors
@@ -447,46 +489,58 @@ class ReMASTER(OffPolicyAlgorithm):
         # Actor target: a step of rho * delta_1 * grad log pi on the mean (spec 3.3)
         advantage = (rho * td_errors[0]).unsqueeze(-1)
         mean_targets = means + advantage * (data.actions - means) / (2 * behaviour_std**2)
-        targets = TrainingTargets(value_targets, mean_targets, rho, log_ratio >= math.log(self.rho_max))
-        if not with_training_pass:
-            return targets, None
-        return targets, tuple(output[:-1, 2 * n_seq :] for output in level_outputs)
+        if self.actor_target_clip < math.inf:
+            mean_targets = mean_targets.clamp(-self.actor_target_clip, self.actor_target_clip)
+        return TrainingTargets(value_targets, mean_targets, rho, log_ratio >= math.log(self.rho_max))
 
+    def gradient_step(self, data: SequenceReplayBufferSamples) -> UpdateStats:
+        """
+        One update on a batch of windows: the targets, both losses' gradients from one training
+        pass, and both optimisers' steps; then ``_on_gradient_step``.
 
-    def _gradient_step(self, data: SequenceReplayBufferSamples) -> th.Tensor:
-        """One update on a batch of windows; returns the logged statistics as one tensor."""
+        :param data: Windows from the replay buffer.
+        :return: The update's statistics.
+        """
         policy = self.policy
         mask = data.mask
         seq_len, n_seq = mask.shape
         n_levels = len(self.level_gammas)
         # Fresh neuronal noise for the three passes (targets A and B, training), drawn at once
         noise = policy.core.draw_noise(seq_len + 1, 3 * n_seq, self.device)
-        if policy.has_fast_backward:  # the training pass joins the target passes; backward by hand
-            targets, training_outputs = self._replay_passes(data, noise, with_training_pass=True)
+        training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
+        training_outputs = None
+        if policy.hand_backward and self.target_policy is None:
+            # The training pass joins the target passes in one batched no-grad pass
+            replay = policy.replay(
+                data.observations, data.next_observations, data.initial_states, noise, with_training_pass=True
+            )
+            targets = self.targets_from_replay(data, replay)
+            training_outputs = replay.training_outputs
         else:
-            target_noise = [None if n is None else n[:, : 2 * n_seq] for n in noise]
-            targets, training_outputs = self._replay_passes(data, target_noise, with_training_pass=False)
+            targets = self.compute_targets(data, [None if n is None else n[:, : 2 * n_seq] for n in noise])
+
+        live = mask.unsqueeze(-1)
+        n_live = mask.sum().clamp(min=1.0)
+        diagnostics: dict[str, th.Tensor] = {}
 
         def losses(values: th.Tensor, means: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
             # Means over all entries, masked ones included, as the original's mean squared errors
             value_errors = (targets.values - values) ** 2 * mask
-            mean_errors = (targets.means - means) ** 2 * mask.unsqueeze(-1)
+            mean_errors = (targets.means - means) ** 2 * live
             critic_loss = self.critic_loss_scale * value_errors.sum() / value_errors.numel()
             actor_loss = self.actor_loss_scale * mean_errors.sum() / (n_levels * mean_errors.numel())
-            level_errors.append(value_errors.detach().sum(dim=(1, 2)))  # kept for the per-level logging
+            with th.no_grad():
+                diagnostics["value_losses"] = value_errors.sum(dim=(1, 2)) / n_live
+                # |pre-tanh| > 2 exactly where |tanh| > tanh(2)
+                saturated = (means.abs() > math.tanh(2.0)) * live
+                diagnostics["mean_saturation"] = saturated.sum(dim=(0, 1)) / n_live
+                distance = (targets.means - means).abs() * live
+                diagnostics["actor_target_distance"] = distance.sum() / (n_live * means.shape[-1])
             return critic_loss, actor_loss
 
-        level_errors: list[th.Tensor] = []
-        if training_outputs is not None:
-            x = policy._flatten(data.observations)
-            (critic_loss, actor_loss), (critic_grads, actor_grads) = policy.gradients_from_outputs(
-                x, data.initial_states, training_outputs, losses
-            )
-        else:
-            training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
-            (critic_loss, actor_loss), (critic_grads, actor_grads) = policy.loss_gradients(
-                data.observations, data.initial_states, losses, noise=training_noise, fast=False
-            )
+        (critic_loss, actor_loss), (critic_grads, actor_grads) = policy.loss_gradients(
+            data.observations, data.initial_states, losses, noise=training_noise, level_outputs=training_outputs
+        )
         if not bool(th.isfinite(critic_loss) & th.isfinite(actor_loss)):
             raise RuntimeError(
                 f"ReMASTER stopped: non-finite loss (critic_loss={critic_loss.item()}, actor_loss="
@@ -494,20 +548,45 @@ class ReMASTER(OffPolicyAlgorithm):
             )
         # Two optimisers over all parameters, each with the gradient of its own loss (spec 3.5)
         params = policy.trainable_parameters()
+        grad_norms = []
         for optimizer, grads in ((policy.critic_optimizer, critic_grads), (policy.actor_optimizer, actor_grads)):
             for param, grad in zip(params, grads):
                 param.grad = grad
+            present = [grad for grad in grads if grad is not None]
+            grad_norms.append(th.nn.utils.get_total_norm(present))
             if self.max_grad_norm < math.inf:
                 th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
             optimizer.step()
         policy.zero_grad(set_to_none=True)
+        if self.target_policy is not None:
+            polyak_update(policy.parameters(), self.target_policy.parameters(), self.target_tau)
 
         with th.no_grad():
-            n_live = mask.sum().clamp(min=1.0)
-            level_losses = level_errors[0] / n_live
-            rho_mean = (targets.rho * mask).sum() / n_live
-            clipped = (targets.rho_clipped.float() * mask).sum() / n_live
-            return th.cat([th.stack([critic_loss.detach(), actor_loss.detach(), rho_mean, clipped]), level_losses])
+            stats = UpdateStats(
+                critic_loss=critic_loss.detach(),
+                actor_loss=actor_loss.detach(),
+                rho_mean=(targets.rho * mask).sum() / n_live,
+                rho_clipped_fraction=(targets.rho_clipped.float() * mask).sum() / n_live,
+                value_losses=diagnostics["value_losses"],
+                critic_grad_norm=grad_norms[0],
+                actor_grad_norm=grad_norms[1],
+                mean_saturation=diagnostics["mean_saturation"],
+                actor_target_distance=diagnostics["actor_target_distance"],
+            )
+        self._on_gradient_step(data, targets, stats)
+        return stats
+
+    def _on_gradient_step(
+        self, data: SequenceReplayBufferSamples, targets: TrainingTargets, stats: UpdateStats
+    ) -> None:
+        """
+        Called after every gradient step, after both optimiser steps; does nothing. Override it in a
+        subclass to record or act on updates (``examples/collapse_counterfactual.py`` does).
+
+        :param data: The update's batch of windows.
+        :param targets: Its targets.
+        :param stats: Its statistics.
+        """
 
     # ----- learn -----------------------------------------------------------------------------------
     def _setup_learn(
@@ -626,10 +705,14 @@ class ReMASTER(OffPolicyAlgorithm):
             "_next_rollout_state",
             "_ou_noise",
             "_behaviour_log_prob",
+            "target_policy",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        return ["policy", "policy.critic_optimizer", "policy.actor_optimizer"], []
+        state_dicts = ["policy", "policy.critic_optimizer", "policy.actor_optimizer"]
+        if self.target_policy is not None:
+            state_dicts.append("target_policy")
+        return state_dicts, []
 
 
 def gaussian_log_prob(deviation: Any, std: float) -> Any:

@@ -1,0 +1,233 @@
+"""
+The phase-1 reliability study (issue 16): why ReMASTER agents collapse, and which one change stops it.
+
+Each **arm** is phase 1 of the protocol at the paper's settings (RGB, 12,000 episodes, noise decay
+T = 3000) with exactly one change, named after it. Runs go through the project's resumable runner
+into ``results/reliability/<arm>/remaster/seed_<N>/``; the paper's settings are arm ``baseline``,
+whose first seeds may stay under ``results/protocol/remaster/``.
+
+A **collapse** (the issue's definition): the 100-episode success rate falls from >= 0.75 to < 0.25
+within 150 episodes. ``summarize`` writes ``summary.csv`` (``SUMMARY_COLUMNS``) and ``fisher_exact``
+compares an arm's collapse count with the baseline's.
+
+    python -m sb3_remaster.experiments.reliability arms
+    python -m sb3_remaster.experiments.reliability run --arm target_network --seed 4
+    python -m sb3_remaster.experiments.reliability summary
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_remaster.experiments.protocol import make_protocol, parse_seeds
+
+#: Where the study's runs go, and where the paper-settings seeds of the reproduction already are.
+RELIABILITY_ROOT = Path("results/reliability")
+PROTOCOL_ROOT = Path("results/protocol")
+#: Phase 1 at the paper's settings: the only phase every arm runs.
+PHASE1 = make_protocol(episodes=[12_000], sequences=["RGB"], decay_episodes=[3000.0])
+
+SUMMARY_COLUMNS = ("arm", "seed", "episodes", "final_success", "collapses", "first_collapse_episode")
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One arm: a name, what it changes, and the runner overrides that change it."""
+
+    name: str
+    change: str
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+
+
+#: The paper text's environment: every parameter of the README's paper-versus-code table at its
+#: paper value (``docs/env-paper-vs-code.md``); the registered 128-step limit and ``success_steps``
+#: are already the paper's.
+PAPER_ENV = {
+    "env.obs_scale": 5.0,
+    "env.target_area": 8.0,
+    "env.min_target_distance": 2.0,
+    "env.rotation_gain": math.pi / 4,
+    "env.speed": math.pi / 4,
+    "env.max_turn": math.pi / 2,
+    "env.max_displacement": math.inf,
+    "env.clip_actions": True,
+    "env.reward_obs_index": 5,
+}
+
+ARMS: dict[str, Arm] = {
+    arm.name: arm
+    for arm in (
+        Arm("baseline", "none: the paper's settings as the authors' code runs them"),
+        Arm("paper_env", "the paper text's environment (every paper-vs-code parameter)", PAPER_ENV),
+        Arm("actor_target_clip", "actor targets clipped to the action range [-1, 1]", {"actor_target_clip": 1.0}),
+        Arm("max_grad_norm_1", "each loss's gradient clipped to norm 1", {"max_grad_norm": 1.0}),
+        Arm("rho_max_1", "importance ratio truncated at 1 instead of 16", {"rho_max": 1.0}),
+        Arm("target_network", "a Polyak-averaged target network (tau 0.005) for the target passes", {"target_tau": 0.005}),
+    )
+}
+
+
+def get_arm(name: str) -> Arm:
+    if name not in ARMS:
+        raise ValueError(f"arm must be one of {sorted(ARMS)}, got {name!r}")
+    return ARMS[name]
+
+
+# ----- collapses -----------------------------------------------------------------------------------
+def rolling_success(success: np.ndarray, window: int = 100) -> np.ndarray:
+    """Success over the last ``window`` episodes, at each episode from the ``window``-th on (0-based
+    entry i covers episodes i .. i + window - 1)."""
+    success = np.asarray(success, dtype=float)
+    if len(success) < window:
+        return np.zeros(0)
+    sums = np.cumsum(np.concatenate([[0.0], success]))
+    return (sums[window:] - sums[:-window]) / window
+
+
+def find_collapses(
+    success: np.ndarray, high: float = 0.75, low: float = 0.25, within: int = 150, window: int = 100
+) -> list[int]:
+    """
+    Collapses of a run: the ``window``-episode success falls from ``>= high`` to ``< low`` within
+    ``within`` episodes. A further collapse counts only after the rate is back at ``>= high``.
+
+    :param success: Per-episode success (0/1) of one phase, in order.
+    :return: For each collapse, the episode (0-based, within the phase) that ends the first window
+        below ``low``.
+    """
+    rate = rolling_success(success, window)
+    collapses: list[int] = []
+    last_high: int | None = None  # most recent window end at >= high, since the last collapse
+    armed = True
+    for i, value in enumerate(rate):
+        if value >= high:
+            last_high, armed = i, True
+        elif value < low and armed and last_high is not None and i - last_high <= within:
+            collapses.append(i + window - 1)
+            armed, last_high = False, None
+    return collapses
+
+
+# ----- summary -------------------------------------------------------------------------------------
+def run_dirs(root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT) -> list[tuple[str, int, Path]]:
+    """Every run of the study: (arm, seed, run directory); baseline seeds from the reproduction too."""
+    found: dict[tuple[str, int], Path] = {}
+    for seed_dir in sorted(protocol_root.glob("remaster/seed_*")):
+        found[("baseline", int(seed_dir.name.split("_")[1]))] = seed_dir
+    for arm in ARMS:
+        for seed_dir in sorted((root / arm).glob("remaster/seed_*")):
+            found[(arm, int(seed_dir.name.split("_")[1]))] = seed_dir
+    return [(arm, seed, path) for (arm, seed), path in sorted(found.items(), key=lambda item: (list(ARMS).index(item[0][0]), item[0][1]))]
+
+
+def phase1_success(run_dir: Path) -> np.ndarray:
+    """Per-episode success of phase 1 from a run's ``episodes.csv``."""
+    with open(run_dir / "episodes.csv", newline="") as handle:
+        return np.array([int(row["success"]) for row in csv.DictReader(handle) if row["phase"] == "1"], dtype=int)
+
+
+def summarize(root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT, last: int = 1000) -> list[dict[str, Any]]:
+    """One row per run (``SUMMARY_COLUMNS``); ``final_success`` is over the last ``last`` episodes and
+    empty for a run that has not finished phase 1."""
+    rows = []
+    for arm, seed, run_dir in run_dirs(root, protocol_root):
+        success = phase1_success(run_dir)
+        collapses = find_collapses(success)
+        finished = len(success) >= PHASE1.phase(1).episodes
+        rows.append(
+            {
+                "arm": arm,
+                "seed": seed,
+                "episodes": len(success),
+                "final_success": f"{np.mean(success[-last:]):.4f}" if finished else "",
+                "collapses": len(collapses),
+                "first_collapse_episode": collapses[0] if collapses else "",
+            }
+        )
+    return rows
+
+
+def write_summary(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=SUMMARY_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def fisher_exact(a: int, b: int, c: int, d: int) -> float:
+    """
+    Two-sided Fisher exact test of the 2x2 table [[a, b], [c, d]] (e.g. collapsed / not collapsed
+    seeds of an arm against the baseline): the sum of the probabilities, under the hypergeometric
+    null with the margins fixed, of every table no more likely than the observed one.
+    """
+    if min(a, b, c, d) < 0:
+        raise ValueError(f"the table's counts must be >= 0, got {[[a, b], [c, d]]}")
+    row1, col1, n = a + b, a + c, a + b + c + d
+
+    def probability(x: int) -> float:
+        return math.comb(col1, x) * math.comb(n - col1, row1 - x) / math.comb(n, row1)
+
+    observed = probability(a)
+    support = range(max(0, row1 + col1 - n), min(row1, col1) + 1)
+    return min(1.0, sum(p for p in map(probability, support) if p <= observed * (1 + 1e-9)))
+
+
+# ----- command line --------------------------------------------------------------------------------
+def _run(args: argparse.Namespace) -> None:
+    from sb3_remaster.experiments.runner import run_experiment
+
+    arm = get_arm(args.arm)
+    for seed in parse_seeds(args.seeds):
+        result = run_experiment(
+            "remaster",
+            seed,
+            Path(args.root) / arm.name,
+            protocol=PHASE1,
+            overrides=dict(arm.overrides),
+            torch_threads=1,
+            handle_signals=True,
+        )
+        print(f"{arm.name} seed {seed}: {result.status}, {result.episodes} episodes, {result.seconds:.0f} s")
+        if result.status == "interrupted":
+            break
+
+
+def _summary(args: argparse.Namespace) -> None:
+    rows = summarize(Path(args.root), Path(args.protocol_root))
+    write_summary(rows, Path(args.root) / "summary.csv")
+    for row in rows:
+        print(", ".join(f"{key}={row[key]}" for key in SUMMARY_COLUMNS))
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m sb3_remaster.experiments.reliability", description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    commands.add_parser("arms", help="list the arms and what each changes")
+    run = commands.add_parser("run", help="run seeds of one arm (resumable; SIGTERM stops after a checkpoint)")
+    run.add_argument("--arm", required=True, help=f"one of {', '.join(ARMS)}")
+    run.add_argument("--seeds", "--seed", required=True, help="e.g. 4 or 0-5 or 1,3,4")
+    summary = commands.add_parser("summary", help="write ROOT/summary.csv and print it")
+    for sub in (run, summary):
+        sub.add_argument("--root", default=str(RELIABILITY_ROOT), help="the study's results (default %(default)s)")
+    summary.add_argument("--protocol-root", default=str(PROTOCOL_ROOT), help="baseline seeds of the reproduction")
+    args = parser.parse_args(argv)
+    if args.command == "arms":
+        for arm in ARMS.values():
+            print(f"{arm.name:18s} {arm.change}; overrides {dict(arm.overrides) or '{}'}")
+    elif args.command == "run":
+        _run(args)
+    else:
+        _summary(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
