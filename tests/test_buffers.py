@@ -624,3 +624,70 @@ def test_pickle_keeps_only_written_rows_until_full():
     assert restored.pos == buffer.pos and not restored.full
     Stream(1, k0=30).add_to(restored, 5)  # it keeps working
     assert restored.pos == 35
+
+
+# ----------------------------------------------------------------------------- the original's replay
+def test_pad_episodes_charges_L_minus_1_rows_per_episode_and_never_samples_them():
+    buffer = make_buffer(60, 1, pad_episodes=True)
+    stream = Stream(1)
+    stream.add_to(buffer, 20)  # episodes of 1, 3, 5, 12 steps: four ends, (L - 1) rows each
+    finished = 4 if sum(EPISODE_LENGTHS[0][:4]) <= 20 else 3
+    assert buffer.pos == 20 + finished * (L - 1)
+    assert buffer.padding[: buffer.pos, 0].sum() == finished * (L - 1)
+    samples = sample(buffer, 400)
+    env, k, mask = decode(samples)
+    live = mask > 0
+    # Nothing live was ever a padding row: after a wrap those hold stale steps, so every live
+    # position must be a step newer than the oldest one kept
+    wrapped = make_buffer(40, 1, pad_episodes=True)
+    wrapped_stream = Stream(1)
+    wrapped_stream.add_to(wrapped, 117)
+    _, k_wrapped, mask_wrapped = decode(sample(wrapped, 400))
+    assert wrapped.full and (k_wrapped[mask_wrapped > 0] > wrapped_stream.newest_k - 40).all()
+    # Every live position is a real step of one episode, masked at its end as without padding
+    for j in range(k.shape[1]):
+        k0 = k[0, j]
+        assert mask_lengths(mask[:, j : j + 1])[0] <= expected_mask_bound(stream, 0, k0)
+        assert (np.diff(k[live[:, j], j]) == 1).all()
+    # Capacity: a small padded buffer wraps (drops old episodes) earlier than an unpadded one
+    small_padded, small = make_buffer(30, 1, pad_episodes=True), make_buffer(30, 1)
+    Stream(1).add_to(small_padded, 25)
+    Stream(1).add_to(small, 25)
+    assert small_padded.full and not small.full
+
+
+def test_unsampled_newest_rows_are_never_live():
+    buffer = make_buffer(60, 1, unsampled_newest=7)
+    stream = Stream(1)
+    stream.add_to(buffer, 47)
+    _, k, mask = decode(sample(buffer, 500))
+    assert k[mask > 0].max() <= stream.newest_k - 7
+    assert k[mask > 0].max() == stream.newest_k - 7  # and the rows before them still are
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(pad_episodes=True, n_envs=2), "pad_episodes"),
+    (dict(unsampled_newest=-1), "unsampled_newest"),
+])
+def test_original_replay_options_are_checked(kwargs, match):
+    n_envs = kwargs.pop("n_envs", 1)
+    with pytest.raises(ValueError, match=match):
+        make_buffer(60, n_envs, **kwargs)
+
+
+def test_first_step_states_are_the_stored_states_of_the_first_row(filled):
+    buffer, stream = filled
+    samples = sample(buffer, 64)
+    env, k, mask = decode(samples)
+    lengths = mask_lengths(mask)
+    for j in range(k.shape[1]):
+        expected = encoded_state(env[0, j], k[0, j])
+        for stored, value in zip(samples.first_step_states, expected):
+            np.testing.assert_array_equal(stored[j].numpy(), value)
+        step = stream.steps[(env[0, j], k[0, j])]
+        # the original starts pass B from zeros only in windows at an episode start shorter than L
+        short_start = step.t == 0 and samples.initial_states[0][j].abs().sum() == 0 and lengths[j] < L
+        if step.t != 0:
+            assert bool(samples.stored_next_start[j])
+        elif short_start and expected_mask_bound(stream, env[0, j], k[0, j]) == L:
+            assert not bool(samples.stored_next_start[j])

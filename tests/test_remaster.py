@@ -398,3 +398,31 @@ def test_out_of_bounds_actions_are_logged():
     model.learn(total_timesteps=100)
     logged = model.logger.name_to_value.get("rollout/actions_out_of_bounds")
     assert logged is not None and 0.2 < logged <= 1.0
+
+
+def test_pass_b_from_stored_state_is_the_originals_pass_b():
+    model = small_model(policy_kwargs=dict(noise_std=0.0), pass_b_from_stored_state=True)
+    model.learn(total_timesteps=300)
+    policy = model.policy
+    np.random.seed(0)
+    data = model.replay_buffer.sample(200)
+    stored = data.stored_next_start
+    assert stored.any() and (~stored).any()
+    replay = policy.replay(
+        data.observations,
+        data.next_observations,
+        data.initial_states,
+        next_start_states=data.first_step_states,
+        next_start_stored=stored,
+    )
+    with th.no_grad():
+        from_stored, _, _ = policy.forward_sequence(data.next_observations, data.first_step_states)
+        recomputed = policy.replay(data.observations, data.next_observations, data.initial_states).next_values
+    th.testing.assert_close(replay.next_values[:, :, stored], from_stored[:, :, stored])
+    th.testing.assert_close(replay.next_values[:, :, ~stored], recomputed[:, :, ~stored])
+    # The option reaches the targets; without it they are the recomputed pass's
+    with_option = model.compute_targets(data)
+    model.pass_b_from_stored_state = False
+    without = model.compute_targets(data)
+    assert not th.allclose(with_option.values[:, :, stored], without.values[:, :, stored])
+    th.testing.assert_close(with_option.values[:, :, ~stored], without.values[:, :, ~stored])

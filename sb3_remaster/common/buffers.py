@@ -40,6 +40,12 @@ class SequenceReplayBuffer(ReplayBuffer):
     :param n_envs: Number of parallel environments.
     :param optimize_memory_usage: Not supported (next observations are needed per row); must be False.
     :param handle_timeout_termination: Treat time-outs as non-terminal (bootstrap), see SB3 issue #284.
+    :param pad_episodes: Charge ``sequence_length - 1`` rows of capacity after every finished
+        episode, as the original's padding slots do (they are never sampled); one env only.
+        Default False: capacity counts real transitions.
+    :param unsampled_newest: Never sample the newest this many rows (padding rows included): windows
+        are masked as if the write head were that far back. The original's is 153 (``max_steps +
+        L``, its steps whose episode length is not yet known). Default 0.
     """
 
     def __init__(
@@ -53,6 +59,8 @@ class SequenceReplayBuffer(ReplayBuffer):
         n_envs: int = 1,
         optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
+        pad_episodes: bool = False,
+        unsampled_newest: int = 0,
     ) -> None:
         if not isinstance(observation_space, spaces.Box):
             raise ValueError(f"SequenceReplayBuffer needs a Box observation_space, got {observation_space}")
@@ -60,6 +68,10 @@ class SequenceReplayBuffer(ReplayBuffer):
             raise ValueError("optimize_memory_usage=True is not supported by SequenceReplayBuffer; use False")
         if not (isinstance(sequence_length, (int, np.integer)) and not isinstance(sequence_length, bool)) or sequence_length < 1:
             raise ValueError(f"sequence_length must be an integer >= 1, got {sequence_length!r}")
+        if pad_episodes and n_envs != 1:
+            raise ValueError(f"pad_episodes=True needs n_envs=1 (rows are shared by the envs), got n_envs={n_envs}")
+        if not (isinstance(unsampled_newest, (int, np.integer)) and unsampled_newest >= 0):
+            raise ValueError(f"unsampled_newest must be an integer >= 0, got {unsampled_newest!r}")
         if buffer_size // n_envs < sequence_length:
             raise ValueError(
                 f"buffer_size ({buffer_size}) must hold at least one window of sequence_length "
@@ -81,6 +93,10 @@ class SequenceReplayBuffer(ReplayBuffer):
         )
         self.episode_starts = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         self.behaviour_log_probs = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+        self.pad_episodes = bool(pad_episodes)
+        self.unsampled_newest = int(unsampled_newest)
+        #: Rows that hold padding (pad_episodes), never a window's start
+        self.padding = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
 
     def __getstate__(self) -> dict[str, Any]:
         # Pickle (save_replay_buffer, checkpoints) only the rows written so far: at the paper's size
@@ -106,6 +122,10 @@ class SequenceReplayBuffer(ReplayBuffer):
             for key in trimmed:
                 state[key] = padded(state[key])
             state["rnn_states"] = tuple(padded(array) for array in state["rnn_states"])
+        # Buffers pickled before the original's replay options existed
+        state.setdefault("pad_episodes", False)
+        state.setdefault("unsampled_newest", 0)
+        state.setdefault("padding", np.zeros((state["buffer_size"], state["n_envs"]), dtype=bool))
         self.__dict__.update(state)
 
     def add(  # type: ignore[override]
@@ -133,7 +153,18 @@ class SequenceReplayBuffer(ReplayBuffer):
             storage[self.pos] = tensor
         self.episode_starts[self.pos] = episode_start
         self.behaviour_log_probs[self.pos] = behaviour_log_prob
+        self.padding[self.pos] = False
         super().add(obs, next_obs, action, reward, done, infos)  # writes row `pos`, then advances it
+        if self.pad_episodes and done[0]:
+            # The original's L - 1 padding slots: rows that end every window reaching them (done)
+            for _ in range(self.sequence_length - 1):
+                self.padding[self.pos] = True
+                self.episode_starts[self.pos] = False
+                self.dones[self.pos] = 1.0
+                self.timeouts[self.pos] = 0.0
+                self.pos += 1
+                if self.pos == self.buffer_size:
+                    self.full, self.pos = True, 0
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> SequenceReplayBufferSamples:  # type: ignore[override]
         """
@@ -147,6 +178,8 @@ class SequenceReplayBuffer(ReplayBuffer):
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         n_stored = self.buffer_size if self.full else self.pos
         oldest = self.pos if self.full else 0
+        # Rows the original would not sample yet count as not stored (unsampled_newest)
+        n_stored -= min(n_stored, self.unsampled_newest)
         if n_stored == 0:
             raise RuntimeError("Cannot sample from an empty SequenceReplayBuffer")
         starts, env_indices, lengths = self._sample_window_starts(batch_size, n_stored, oldest)
@@ -163,10 +196,13 @@ class SequenceReplayBuffer(ReplayBuffer):
             n_candidates = 4 * n_windows * seq_len
             age = np.random.randint(0, n_stored, size=n_candidates)
             env_index = np.random.randint(0, self.n_envs, size=n_candidates)
-            is_start = self.episode_starts[(oldest + age) % self.buffer_size, env_index]
+            rows = (oldest + age) % self.buffer_size
+            is_start = self.episode_starts[rows, env_index]
             # An episode start has weight L (accepted always), any other step weight 1 (accepted
             # with probability 1/L) and needs its predecessor, so it cannot be the oldest step.
             accept = is_start | ((np.random.randint(0, seq_len, size=n_candidates) == 0) & (age > 0))
+            if self.pad_episodes:
+                accept &= ~self.padding[rows, env_index]
             length = np.where(is_start, np.random.randint(1, seq_len + 1, size=n_candidates), seq_len)
             ages.append(age[accept])
             envs.append(env_index[accept])
@@ -211,6 +247,10 @@ class SequenceReplayBuffer(ReplayBuffer):
         initial_states = tuple(
             np.where(starts_episode, 0.0, storage[previous_rows, env_indices]) for storage in self.rnn_states
         )
+        first_step_states = tuple(storage[start_rows, env_indices] for storage in self.rnn_states)
+        # The original starts pass B from the stored state after the first step, except in windows
+        # at an episode start shorter than L (its "s <= 23" windows, whose pass B starts from zeros)
+        stored_next_start = ~(starts_episode[:, 0] & (lengths < seq_len))
 
         terminal = self.dones[rows, env_indices] * (1.0 - self.timeouts[rows, env_indices])
         data = (
@@ -226,4 +266,6 @@ class SequenceReplayBuffer(ReplayBuffer):
         return SequenceReplayBufferSamples(
             *tensors,
             initial_states=tuple(self.to_torch(state.astype(np.float32)) for state in initial_states),
+            first_step_states=tuple(self.to_torch(state.astype(np.float32)) for state in first_step_states),
+            stored_next_start=self.to_torch(stored_next_start),
         )

@@ -2,6 +2,7 @@
 
 from typing import NamedTuple
 
+import numpy as np
 import torch as th
 
 # The recurrent state of a core, generic in length and shapes: (c_1, u_1, ..., c_L, u_L) for the
@@ -24,6 +25,9 @@ class SequenceReplayBufferSamples(NamedTuple):
     mask: th.Tensor  # (seq_len, n_seq), 1 on positions that are trained on
     behaviour_log_probs: th.Tensor  # (seq_len, n_seq), log-density of the action under the behaviour policy
     initial_states: RNNState  # each (n_seq, size_i): state before the first step of the window
+    # each (n_seq, size_i): the stored state after the window's first step (the original's pass-B start)
+    first_step_states: RNNState | None = None
+    stored_next_start: th.Tensor | None = None  # (n_seq,) bool: where the original starts pass B there
 
 
 class TrainingTargets(NamedTuple):
@@ -33,6 +37,14 @@ class TrainingTargets(NamedTuple):
     means: th.Tensor  # (seq_len, n_seq, action_dim): mu + rho * delta_1 * (a - mu) / (2 sigma^2)
     rho: th.Tensor  # (seq_len, n_seq): truncated importance ratio
     rho_clipped: th.Tensor  # (seq_len, n_seq): True where the ratio hit rho_max
+
+
+class ActingInputs(NamedTuple):
+    """What the most recent action of training was chosen from (``ReMASTER.acting_inputs``)."""
+
+    observations: np.ndarray  # (n_envs, *obs_shape), as the policy saw them (normalised if VecNormalize)
+    episode_starts: np.ndarray  # (n_envs,) True where that observation began an episode
+    states: RNNState  # each (n_envs, size_i): the state after the network consumed the observation
 
 
 class ReplayOutputs(NamedTuple):

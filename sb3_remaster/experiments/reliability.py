@@ -71,6 +71,12 @@ ARMS: dict[str, Arm] = {
         Arm("max_grad_norm_1", "each loss's gradient clipped to norm 1", {"max_grad_norm": 1.0}),
         Arm("rho_max_1", "importance ratio truncated at 1 instead of 16", {"rho_max": 1.0}),
         Arm("target_network", "a Polyak-averaged target network (tau 0.005) for the target passes", {"target_tau": 0.005}),
+        Arm(
+            "original_replay",
+            "the original's replay: L-1 padding rows of capacity per episode, the newest 153 rows never "
+            "sampled, pass B from the stored state",
+            {"replay_buffer_kwargs": {"pad_episodes": True, "unsampled_newest": 153}, "pass_b_from_stored_state": True},
+        ),
     )
 }
 

@@ -194,6 +194,8 @@ class ReMASTERPolicy(BasePolicy):
         initial_states: RNNState,
         noise: Sequence[th.Tensor | None] | None = None,
         with_training_pass: bool = False,
+        next_start_states: RNNState | None = None,
+        next_start_stored: th.Tensor | None = None,
     ) -> ReplayOutputs:
         """
         The no-grad passes of an update over a batch of windows, as one pass of the core over
@@ -205,25 +207,44 @@ class ReMASTERPolicy(BasePolicy):
         with the current weights, so the two differ on every window, also at an episode start.
         With ``with_training_pass`` a third block runs the window itself, whose level outputs then
         feed the hand-written backward (``loss_gradients(..., level_outputs=...)``).
+        With ``next_start_states``, pass B instead starts, where ``next_start_stored`` is True, from
+        those states (the stored states after each window's first step) over the next observations:
+        the original's pass B.
 
         :param observations: (seq_len, n_seq, *obs_shape)
         :param next_observations: (seq_len, n_seq, *obs_shape)
         :param initial_states: The windows' initial states, each (n_seq, size_i).
         :param noise: Optional standard-normal neuronal noise per level, (seq_len + 1, n_blocks * n_seq, size_l).
         :param with_training_pass: Also run the training pass.
+        :param next_start_states: Each (n_seq, size_i): where pass B may start instead.
+        :param next_start_stored: (n_seq,) bool: the windows whose pass B starts from ``next_start_states``.
         """
         n_seq = observations.shape[1]
         inputs_a = th.cat([observations, next_observations[-1:]], dim=0)
         inputs_b = th.cat([observations[:1], next_observations], dim=0)
+        states_b = initial_states
+        if next_start_states is not None:
+            assert next_start_stored is not None
+            stored = next_start_stored.view(1, n_seq, *([1] * (observations.dim() - 2)))
+            # From the stored state on: the next observations, then a step whose output is unused
+            inputs_b = th.where(stored, th.cat([next_observations, next_observations[-1:]], dim=0), inputs_b)
+            states_b = tuple(
+                th.where(next_start_stored.unsqueeze(-1), stored_state, state)
+                for stored_state, state in zip(next_start_states, initial_states)
+            )
         blocks = [inputs_a, inputs_b, inputs_a] if with_training_pass else [inputs_a, inputs_b]
         x = self.flatten_observations(th.cat(blocks, dim=1))  # (seq_len + 1, n_blocks * n_seq, obs_dim)
-        state = tuple(th.cat([s] * len(blocks), dim=0) for s in initial_states)
+        block_states = [initial_states, states_b, initial_states][: len(blocks)]
+        state = tuple(th.cat(parts, dim=0) for parts in zip(*block_states))
         level_outputs, _ = self.core(x, state, noise=noise)
         values_all, means_all = self.heads([output[:, : 2 * n_seq] for output in level_outputs])
         training_outputs = tuple(output[:-1, 2 * n_seq :] for output in level_outputs) if with_training_pass else None
+        next_values = values_all[:, 1:, n_seq:]
+        if next_start_states is not None:  # V(s_t+1) at step t of a pass started after the first step
+            next_values = th.where(next_start_stored.view(1, 1, n_seq), values_all[:, :-1, n_seq:], next_values)
         return ReplayOutputs(
             values=values_all[:, :-1, :n_seq],
-            next_values=values_all[:, 1:, n_seq:],
+            next_values=next_values,
             means=means_all[:-1, :n_seq],
             training_outputs=training_outputs,
         )

@@ -20,6 +20,7 @@ from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_
 from sb3_remaster.common.buffers import SequenceReplayBuffer
 from sb3_remaster.common.noise import AnnealedOUNoise
 from sb3_remaster.common.type_aliases import (
+    ActingInputs,
     ReplayOutputs,
     RNNState,
     SequenceReplayBufferSamples,
@@ -96,6 +97,11 @@ class ReMASTER(OffPolicyAlgorithm):
         ``tau`` convention: ``target = tau * online + (1 - tau) * target`` after every gradient
         step). 1.0 (default, as the original and the paper) uses the network being trained; e.g.
         0.005 keeps a slowly following copy. Not in the paper.
+    :param pass_b_from_stored_state: Start the target pass B, as the original, from the stored
+        (stale) state after each window's first step, except in windows at an episode start shorter
+        than ``sequence_length``; False (default) recomputes that first step with the current
+        weights. With ``replay_buffer_kwargs=dict(pad_episodes=True, unsampled_newest=153)`` this is
+        the original's replay exactly.
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
         (spec 6, ``--singlev``).
@@ -148,6 +154,7 @@ class ReMASTER(OffPolicyAlgorithm):
         max_grad_norm: float = math.inf,
         actor_target_clip: float = math.inf,
         target_tau: float = 1.0,
+        pass_b_from_stored_state: bool = False,
         single_value: bool = False,
         critic_loss_scale: float = 1.5,
         actor_loss_scale: float = 0.5,
@@ -199,6 +206,7 @@ class ReMASTER(OffPolicyAlgorithm):
         self.max_grad_norm = max_grad_norm
         self.actor_target_clip = actor_target_clip
         self.target_tau = target_tau
+        self.pass_b_from_stored_state = pass_b_from_stored_state
         self.single_value = single_value
         self.critic_loss_scale = critic_loss_scale
         self.actor_loss_scale = actor_loss_scale
@@ -345,6 +353,16 @@ class ReMASTER(OffPolicyAlgorithm):
         self._apply_noise_schedules()
 
     # ----- collection ------------------------------------------------------------------------------
+    @property
+    def acting_inputs(self) -> ActingInputs:
+        """
+        The observation, episode-start flags and recurrent state behind the most recent action of
+        training. In a callback's ``_on_step`` they are those of the step just taken (the step is
+        stored, and the rollout moves on, after the callbacks).
+        """
+        starts = np.asarray(self._last_episode_starts, dtype=bool).reshape(-1)
+        return ActingInputs(self._last_obs, starts, self._next_rollout_state)  # type: ignore[arg-type]
+
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -457,8 +475,17 @@ class ReMASTER(OffPolicyAlgorithm):
         :return: The targets and the importance ratios.
         """
         network = self.policy if self.target_policy is None else self.target_policy
-        replay = network.replay(data.observations, data.next_observations, data.initial_states, noise)
+        replay = network.replay(
+            data.observations, data.next_observations, data.initial_states, noise, **self._pass_b_start(data)
+        )
         return self.targets_from_replay(data, replay)
+
+    def _pass_b_start(self, data: SequenceReplayBufferSamples) -> dict[str, Any]:
+        if not self.pass_b_from_stored_state:
+            return {}
+        if data.first_step_states is None or data.stored_next_start is None:
+            raise ValueError("pass_b_from_stored_state=True needs samples with first_step_states and stored_next_start")
+        return dict(next_start_states=data.first_step_states, next_start_stored=data.stored_next_start)
 
     @th.no_grad()
     def targets_from_replay(self, data: SequenceReplayBufferSamples, replay: ReplayOutputs) -> TrainingTargets:
@@ -512,7 +539,12 @@ class ReMASTER(OffPolicyAlgorithm):
         if policy.hand_backward and self.target_policy is None:
             # The training pass joins the target passes in one batched no-grad pass
             replay = policy.replay(
-                data.observations, data.next_observations, data.initial_states, noise, with_training_pass=True
+                data.observations,
+                data.next_observations,
+                data.initial_states,
+                noise,
+                with_training_pass=True,
+                **self._pass_b_start(data),
             )
             targets = self.targets_from_replay(data, replay)
             training_outputs = replay.training_outputs
@@ -695,6 +727,115 @@ class ReMASTER(OffPolicyAlgorithm):
         else:
             episodes_at_start, max_episodes = budget
             self._current_progress_remaining = 1.0 - (self._episode_num - episodes_at_start) / max_episodes
+
+    # ----- collection state (exact resume) ---------------------------------------------------------
+    def get_collection_state(self, include_env: bool = True) -> dict[str, Any]:
+        """
+        A snapshot of what collection and training draw on besides the weights and optimiser state
+        (``save``) and the replay buffer (``save_replay_buffer``): the step, episode and update
+        counters and the progress, the last observation and episode starts, the recurrent rollout
+        state, the OU noise process and its generator, SB3's episode statistics, the generators of
+        the action and observation spaces, the global generators the replay sampling and the
+        neuronal noise draw from (NumPy's, Python's ``random``, torch's CPU and, once initialised,
+        CUDA ones), and with ``include_env`` a copy of the env, with its generator and the episode
+        in progress.
+
+        Taken between two rollouts (after ``train``, e.g. in a callback's ``_on_rollout_start``)
+        together with ``save`` (and ``save_replay_buffer``), and given back to the loaded model with
+        ``set_collection_state``, ``learn(..., reset_num_timesteps=False)`` goes on step for step as
+        the uninterrupted ``learn`` would have, also from the middle of an episode (under an
+        episode budget pass the episodes left as ``max_episodes``, and ``set_episode_budget`` for
+        the schedules' progress). Taking it changes nothing in the model or the run.
+
+        :param include_env: Include a deep copy of ``self.env`` (it must deep-copy and pickle, as a
+            ``DummyVecEnv`` of ordinary envs does; a ``SubprocVecEnv`` does not).
+        :return: A deep copy that pickles (with the env, if it pickles).
+        """
+        import random
+
+        def generator(space: spaces.Space | None) -> np.random.Generator | None:
+            return deepcopy(getattr(space, "_np_random", None))
+
+        state = {
+            "num_timesteps": int(self.num_timesteps),
+            "episode_num": int(self._episode_num),
+            "n_updates": int(self._n_updates),
+            "progress_remaining": float(self._current_progress_remaining),
+            "schedule_start_episode": int(self._schedule_start_episode),
+            "warmup_start_timestep": int(self._warmup_start_timestep),
+            "last_obs": deepcopy(self._last_obs),
+            "last_original_obs": deepcopy(self._last_original_obs),
+            "last_episode_starts": deepcopy(self._last_episode_starts),
+            "rollout_state": tuple(tensor.detach().cpu().numpy().copy() for tensor in self._rollout_state),
+            "ou_noise": self._ou_noise.noise.copy(),
+            "ou_rng": deepcopy(self._ou_noise.rng),
+            "ep_info_buffer": None if self.ep_info_buffer is None else list(deepcopy(self.ep_info_buffer)),
+            "ep_success_buffer": None if self.ep_success_buffer is None else list(self.ep_success_buffer),
+            "action_space_rng": generator(self.action_space),
+            "observation_space_rng": generator(self.observation_space),
+            "global_rngs": {
+                "python": random.getstate(),
+                "numpy": np.random.get_state(),
+                "torch": th.get_rng_state(),
+                "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() and th.cuda.is_initialized() else None,
+            },
+        }
+        if include_env:
+            state["env"] = deepcopy(self.env)
+        return state
+
+    def set_collection_state(self, state: dict[str, Any]) -> None:
+        """
+        Put back a ``get_collection_state`` snapshot, on a model loaded from the ``save`` made with
+        it (and its replay buffer): the env of the snapshot (if it has one) becomes the model's
+        env, without a reset, and the global generators are set as they were. ``state`` is not
+        changed (it can be given back again).
+
+        :param state: What ``get_collection_state`` returned (or its unpickled copy).
+        """
+        import random
+        from collections import deque
+
+        if state.get("env") is not None:
+            self.set_env(deepcopy(state["env"]), force_reset=False)
+        self.num_timesteps = int(state["num_timesteps"])
+        self._episode_num = int(state["episode_num"])
+        self._n_updates = int(state["n_updates"])
+        self._current_progress_remaining = float(state["progress_remaining"])
+        self._schedule_start_episode = int(state["schedule_start_episode"])
+        self._warmup_start_timestep = int(state["warmup_start_timestep"])
+        self._last_obs = deepcopy(state["last_obs"])
+        self._last_original_obs = deepcopy(state["last_original_obs"])
+        self._last_episode_starts = deepcopy(state["last_episode_starts"])
+        self._rollout_state = tuple(th.as_tensor(array, device=self.device).clone() for array in state["rollout_state"])
+        noise = np.array(state["ou_noise"], dtype=np.float64)
+        self._noise_rng = deepcopy(state["ou_rng"])
+        self._ou_noise = AnnealedOUNoise(noise.shape[0], noise.shape[1], self.ou_theta, self.ou_clip, self._noise_rng)
+        self._ou_noise.noise = noise
+        for name in ("ep_info_buffer", "ep_success_buffer"):
+            if state[name] is not None:
+                setattr(self, name, deque(deepcopy(state[name]), maxlen=self._stats_window_size))
+        for space, key in ((self.action_space, "action_space_rng"), (self.observation_space, "observation_space_rng")):
+            if state[key] is not None and space is not None:
+                space._np_random = deepcopy(state[key])
+        self._apply_noise_schedules()
+        rngs = state["global_rngs"]
+        random.setstate(rngs["python"])
+        np.random.set_state(rngs["numpy"])
+        th.set_rng_state(rngs["torch"])
+        if rngs["cuda"] is not None and th.cuda.is_available():
+            th.cuda.set_rng_state_all(rngs["cuda"])
+
+    def set_episode_budget(self, episodes_at_start: int, max_episodes: int) -> None:
+        """
+        Count the progress of the ``learn`` under way (``_current_progress_remaining``, which the
+        learning-rate schedules read) as a budget of ``max_episodes`` episodes from episode
+        ``episodes_at_start``. For a resumed run, whose ``learn`` was given only the episodes left:
+        called from a callback once that ``learn`` runs (``_on_rollout_start``), with the budget's
+        original start and size, the schedules go on as in the uninterrupted ``learn``. When
+        ``learn`` stops is not changed.
+        """
+        self._episode_budget = (int(episodes_at_start), int(max_episodes))
 
     # ----- saving ----------------------------------------------------------------------------------
     def _excluded_save_params(self) -> list[str]:
