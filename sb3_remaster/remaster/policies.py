@@ -202,9 +202,11 @@ class ReMASTERPolicy(BasePolicy):
         L + 1 steps from each window's initial state, in column blocks of n_seq, each block with its
         own neuronal noise: pass A over the window's observations (then its last next observation)
         gives V(s_t) and the means; pass B over its first observation and then the next
-        observations gives V(s_t+1). The original instead starts pass B from the stored state after
-        the window's first step (stale, from the network that acted); ours recomputes that step
-        with the current weights, so the two differ on every window, also at an episode start.
+        observations gives V(s_t+1). The original's pass B is the same only for windows at an
+        episode start shorter than L (both start from zeros); on every other window, the full-length
+        ones at an episode start included, it starts from the stored state after the window's
+        first step (stale, from the network that acted), where ours recomputes that step with the
+        current weights.
         With ``with_training_pass`` a third block runs the window itself, whose level outputs then
         feed the hand-written backward (``loss_gradients(..., level_outputs=...)``).
         With ``next_start_states``, pass B instead starts, where ``next_start_stored`` is True, from

@@ -61,7 +61,8 @@ class ReMASTER(OffPolicyAlgorithm):
     truncated BPTT inside each window.
 
     Defaults are the paper's settings as the authors' code runs them (``shared/spec/original-code.md``).
-    Exploration is built in: annealed OU action noise and annealed neuronal noise, both per episode.
+    Exploration is built in: annealed OU action noise and annealed neuronal noise, both per episode
+    by default (``noise_schedule_unit`` and schedules of the progress fit them to other tasks).
     Executed actions are the policy mean plus that noise and are **not** clipped to the action
     bounds (as in the original); wrap the env in ``gymnasium.wrappers.ClipAction`` if it needs them
     inside. During the warm-up the agent acts with its policy and noise (not uniformly at random)
@@ -110,14 +111,24 @@ class ReMASTER(OffPolicyAlgorithm):
     :param actor_loss_scale: Multiplies the actor loss (beta_a = 0.5 in the original).
     :param action_noise_scale: Initial amplitude of the OU action noise above its floor (paper: 0.75).
     :param action_noise_floor: Amplitude the action noise decays to (paper: 0.1).
-    :param action_noise_decay: Per-episode decay rate of the action noise, e = scale * exp(-decay *
-        episode) + floor (paper: 1/3000 in phase 1, 1/750 when relearning).
+    :param action_noise_decay: Decay of the action noise, e = scale * exp(-decay * n) + floor, with
+        n the episodes (or env steps, ``noise_schedule_unit``) since the schedules (re)started (paper:
+        1/3000 per episode in phase 1, 1/750 when relearning). Or an SB3-style schedule: a callable
+        of the remaining progress (1 at the start of ``learn``, 0 at its end) that returns the
+        decay factor itself, e = scale * decay(progress_remaining) + floor (e.g. ``lambda p: p``
+        anneals linearly to the floor); it must return a finite value >= 0.
     :param ou_theta: Mean reversion of the OU process (paper: 0.3).
     :param ou_clip: The OU noise is clipped at this many amplitudes (original: 3).
     :param behaviour_std_eps: Added to the amplitude where it serves as the Gaussian std of the
         behaviour and current policies in the importance ratio (original: 1e-3).
-    :param neuronal_noise_decay: Per-episode decay of the neuronal noise, std = noise_std *
-        exp(-decay * episode), no floor (paper: 1/3000, then 1/750).
+    :param neuronal_noise_decay: Decay of the neuronal noise, std = noise_std * exp(-decay * n), no
+        floor, n counted as for the action noise (paper: 1/3000 per episode, then 1/750). Or a
+        schedule of the remaining progress returning the factor on ``noise_std`` (finite, >= 0).
+    :param noise_schedule_unit: What n counts in the exponential decays: ``"episode"`` (default,
+        the paper's: episodes finished, summed over envs) or ``"step"`` (env steps, summed over
+        envs, e.g. ``action_noise_decay=1 / 20_000`` for a task of a few 100k steps). Both count
+        from the start of ``learn`` (``reset_num_timesteps=True``) or ``restart_schedules``. Not
+        used by a decay given as a schedule of the progress.
     :param replay_buffer_kwargs: Keyword arguments of ``SequenceReplayBuffer``.
     :param policy_kwargs: Arguments of the policy (``rnn_type``, ``level_sizes``, ``timescales``,
         ``noise_std``, ...), see ``ReMASTERPolicy``.
@@ -160,11 +171,12 @@ class ReMASTER(OffPolicyAlgorithm):
         actor_loss_scale: float = 0.5,
         action_noise_scale: float = 0.75,
         action_noise_floor: float = 0.1,
-        action_noise_decay: float = 1.0 / 3000,
+        action_noise_decay: float | Schedule = 1.0 / 3000,
         ou_theta: float = 0.3,
         ou_clip: float = 3.0,
         behaviour_std_eps: float = 1e-3,
-        neuronal_noise_decay: float = 1.0 / 3000,
+        neuronal_noise_decay: float | Schedule = 1.0 / 3000,
+        noise_schedule_unit: str = "episode",
         replay_buffer_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
@@ -217,6 +229,7 @@ class ReMASTER(OffPolicyAlgorithm):
         self.ou_clip = ou_clip
         self.behaviour_std_eps = behaviour_std_eps
         self.neuronal_noise_decay = neuronal_noise_decay
+        self.noise_schedule_unit = noise_schedule_unit
         # Where the noise schedules and the warm-up of the current phase began (restart_schedules)
         self._schedule_start_episode = 0
         self._warmup_start_timestep = 0
@@ -243,9 +256,7 @@ class ReMASTER(OffPolicyAlgorithm):
             )
         if not (isinstance(self.target_tau, (int, float)) and 0.0 < self.target_tau <= 1.0):
             raise ValueError(f"target_tau must be in (0, 1] (1.0: no target network), got {self.target_tau}")
-        for name in ("action_noise_scale", "action_noise_floor", "action_noise_decay", "neuronal_noise_decay"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        self._check_noise_schedules()
         if not self.behaviour_std_eps > 0.0:
             raise ValueError(f"behaviour_std_eps must be > 0, got {self.behaviour_std_eps}")
         if not (self.action_noise_scale + self.action_noise_floor) > 0.0:
@@ -260,6 +271,8 @@ class ReMASTER(OffPolicyAlgorithm):
             self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
         )
         self.policy = self.policy.to(self.device)
+        # The policy builds both optimisers at the critic's rate; train() keeps them on schedule
+        update_learning_rate(self.policy.actor_optimizer, self.actor_lr_schedule(1.0))
         # The target network of the target passes, only where one is asked for (target_tau < 1)
         self.target_policy: ReMASTERPolicy | None = None
         if self.target_tau < 1.0:
@@ -306,21 +319,72 @@ class ReMASTER(OffPolicyAlgorithm):
         return gammas
 
     # ----- schedules -------------------------------------------------------------------------------
+    #: Allowed values of ``noise_schedule_unit``.
+    NOISE_SCHEDULE_UNITS: ClassVar[tuple[str, ...]] = ("episode", "step")
+
+    @staticmethod
+    def _is_number(value: Any) -> bool:
+        """A real number (Python's or NumPy's, not a bool) that compares with floats."""
+        return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+    def _check_noise_schedules(self) -> None:
+        """ValueError for bad noise-schedule arguments, naming the argument and what it allows."""
+        if self.noise_schedule_unit not in self.NOISE_SCHEDULE_UNITS:
+            raise ValueError(
+                f"noise_schedule_unit must be one of {self.NOISE_SCHEDULE_UNITS}, got {self.noise_schedule_unit!r}"
+            )
+        for name in ("action_noise_scale", "action_noise_floor"):
+            value = getattr(self, name)
+            if not (self._is_number(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+        for name in ("action_noise_decay", "neuronal_noise_decay"):
+            value = getattr(self, name)
+            if callable(value):
+                self._decay_factor(name)  # the schedule's value at the start (progress_remaining = 1)
+            elif not (self._is_number(value) and value >= 0.0):
+                raise ValueError(
+                    f"{name} must be a number >= 0 (a decay rate per {self.noise_schedule_unit}) or a callable "
+                    f"of progress_remaining returning the decay factor, got {value!r}"
+                )
+
     @property
     def schedule_episode(self) -> int:
-        """Episodes finished since the noise schedules (re)started."""
+        """Episodes finished (summed over envs) since the noise schedules (re)started."""
         return max(self._episode_num - self._schedule_start_episode, 0)
 
     @property
+    def schedule_step(self) -> int:
+        """Env steps (summed over envs) since the noise schedules (re)started."""
+        return max(self.num_timesteps - self._warmup_start_timestep, 0)
+
+    @property
+    def schedule_count(self) -> int:
+        """n of the exponential decays: ``schedule_episode`` or ``schedule_step`` (``noise_schedule_unit``)."""
+        return self.schedule_step if self.noise_schedule_unit == "step" else self.schedule_episode
+
+    def _decay_factor(self, name: str) -> float:
+        """exp(-decay * n) of the decay ``name``, or its schedule's value at the current progress."""
+        decay = getattr(self, name)
+        if callable(decay):
+            progress = self._current_progress_remaining
+            factor = decay(progress)
+            if not (self._is_number(factor) and math.isfinite(factor) and factor >= 0.0):
+                raise ValueError(
+                    f"{name}, a schedule of progress_remaining, must return a finite number >= 0, "
+                    f"got {factor!r} at progress_remaining={progress}"
+                )
+            return float(factor)
+        return math.exp(-decay * self.schedule_count)
+
+    @property
     def action_noise_amplitude(self) -> float:
-        """Current OU amplitude e = scale * exp(-decay * episode) + floor."""
-        decay = math.exp(-self.action_noise_decay * self.schedule_episode)
-        return self.action_noise_scale * decay + self.action_noise_floor
+        """Current OU amplitude e = scale * exp(-decay * n) + floor (or scale * decay(progress) + floor)."""
+        return self.action_noise_scale * self._decay_factor("action_noise_decay") + self.action_noise_floor
 
     @property
     def neuronal_noise_multiplier(self) -> float:
-        """Current factor exp(-decay * episode) on every level's neuronal noise std."""
-        return math.exp(-self.neuronal_noise_decay * self.schedule_episode)
+        """Current factor exp(-decay * n) (or decay(progress)) on every level's neuronal noise std."""
+        return self._decay_factor("neuronal_noise_decay")
 
     def _apply_noise_schedules(self) -> None:
         # Set only on change: nn.Module attribute writes are slow, and this runs every step
@@ -333,20 +397,28 @@ class ReMASTER(OffPolicyAlgorithm):
             self.policy.action_std = amplitude
 
     def restart_schedules(
-        self, action_noise_decay: float | None = None, neuronal_noise_decay: float | None = None
+        self,
+        action_noise_decay: float | Schedule | None = None,
+        neuronal_noise_decay: float | Schedule | None = None,
+        noise_schedule_unit: str | None = None,
     ) -> None:
         """
         Restart both noise schedules and the warm-up from the next step, as at the start of a
         relearning phase; weights, optimiser state and the replay buffer are left alone (empty the
-        buffer with ``model.replay_buffer.reset()``).
+        buffer with ``model.replay_buffer.reset()``). A decay given as a schedule of the progress
+        follows the progress of ``learn``, which a restart does not change.
 
-        :param action_noise_decay: New per-episode decay of the action noise (``None`` keeps it).
-        :param neuronal_noise_decay: New per-episode decay of the neuronal noise (``None`` keeps it).
+        :param action_noise_decay: New decay of the action noise, a rate or a schedule as in the
+            constructor (``None`` keeps it).
+        :param neuronal_noise_decay: New decay of the neuronal noise (``None`` keeps it).
+        :param noise_schedule_unit: New unit of the rates, ``"episode"`` or ``"step"`` (``None`` keeps it).
         """
         if action_noise_decay is not None:
             self.action_noise_decay = action_noise_decay
         if neuronal_noise_decay is not None:
             self.neuronal_noise_decay = neuronal_noise_decay
+        if noise_schedule_unit is not None:
+            self.noise_schedule_unit = noise_schedule_unit
         self._check_arguments()
         self._schedule_start_episode = self._episode_num
         self._warmup_start_timestep = self.num_timesteps
@@ -756,6 +828,7 @@ class ReMASTER(OffPolicyAlgorithm):
         def generator(space: spaces.Space | None) -> np.random.Generator | None:
             return deepcopy(getattr(space, "_np_random", None))
 
+        cuda = th.cuda.is_available() and th.cuda.is_initialized()
         state = {
             "num_timesteps": int(self.num_timesteps),
             "episode_num": int(self._episode_num),
@@ -777,7 +850,7 @@ class ReMASTER(OffPolicyAlgorithm):
                 "python": random.getstate(),
                 "numpy": np.random.get_state(),
                 "torch": th.get_rng_state(),
-                "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() and th.cuda.is_initialized() else None,
+                "cuda": th.cuda.get_rng_state_all() if cuda else None,
             },
         }
         if include_env:
@@ -807,15 +880,19 @@ class ReMASTER(OffPolicyAlgorithm):
         self._last_obs = deepcopy(state["last_obs"])
         self._last_original_obs = deepcopy(state["last_original_obs"])
         self._last_episode_starts = deepcopy(state["last_episode_starts"])
-        self._rollout_state = tuple(th.as_tensor(array, device=self.device).clone() for array in state["rollout_state"])
+        self._rollout_state = tuple(
+            th.as_tensor(array, device=self.device).clone() for array in state["rollout_state"]
+        )
         noise = np.array(state["ou_noise"], dtype=np.float64)
         self._noise_rng = deepcopy(state["ou_rng"])
-        self._ou_noise = AnnealedOUNoise(noise.shape[0], noise.shape[1], self.ou_theta, self.ou_clip, self._noise_rng)
+        n_envs, action_dim = noise.shape
+        self._ou_noise = AnnealedOUNoise(n_envs, action_dim, self.ou_theta, self.ou_clip, self._noise_rng)
         self._ou_noise.noise = noise
         for name in ("ep_info_buffer", "ep_success_buffer"):
             if state[name] is not None:
                 setattr(self, name, deque(deepcopy(state[name]), maxlen=self._stats_window_size))
-        for space, key in ((self.action_space, "action_space_rng"), (self.observation_space, "observation_space_rng")):
+        spaces_rngs = ((self.action_space, "action_space_rng"), (self.observation_space, "observation_space_rng"))
+        for space, key in spaces_rngs:
             if state[key] is not None and space is not None:
                 space._np_random = deepcopy(state[key])
         self._apply_noise_schedules()
