@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from itertools import combinations
@@ -26,6 +27,7 @@ from sb3_remaster.analysis import (
     recording_consistency,
     segment_midpoints,
 )
+from sb3_remaster.analysis import commands
 from sb3_remaster.analysis.__main__ import main
 
 SMALL = dict(learning_starts=64, buffer_size=4000, sequence_length=8, batch_size=4)
@@ -261,6 +263,45 @@ def test_clamped_high_level_is_bit_identical_while_low_level_runs():
     assert record_episodes(lstm, {}, n_episodes=1, max_steps=5).meta["variant"] == "LSTM"
 
 
+def test_state_layout_from_the_core_names():
+    # c and u come from the core's named state: deterministic, the MTSRNN's c is tanh(u) at every level
+    rec = record_episodes(tiny_model(), {}, n_episodes=2, seed=0, deterministic=True, max_steps=10)
+    for level in range(2):
+        np.testing.assert_allclose(rec.c[level], np.tanh(rec.u[level]), atol=1e-6)
+    # The LSTM's c0 is its output h = o * tanh(cell), u0 its cell state
+    lstm = ReMASTER(
+        "MtsrnnPolicy", "SequentialTargets-v0", policy_kwargs=dict(rnn_type="lstm", level_sizes=(8,)), **SMALL
+    )
+    rec = record_episodes(lstm, {}, n_episodes=2, seed=0, deterministic=True, max_steps=10)
+    assert np.all(np.abs(rec.c[0]) <= np.abs(np.tanh(rec.u[0])) + 1e-6)
+    head = lstm.policy.action_head  # the means are the policy head on the output
+    means = np.tanh(rec.c[0] @ head.weight.detach().numpy().T + head.bias.detach().numpy())
+    np.testing.assert_allclose(rec.means, means, atol=1e-5)
+
+
+def test_recording_geometry_from_the_env(tmp_path):
+    rec = record_episodes(tiny_model(), EASY, n_episodes=1, seed=0, max_steps=5)
+    assert rec.meta["target_radius"] == 3.0 and rec.meta["field_size"] == 15.0
+    loaded = EpisodeRecording.load(rec.save(tmp_path / "easy"))
+    assert (loaded.field_size, loaded.target_radius) == (15.0, 3.0)
+    # Recordings from before the geometry was stored: the env's, with the recorded env arguments
+    old = synthetic_recording(0.0, n_episodes=2)
+    assert "target_radius" not in old.meta and (old.field_size, old.target_radius) == (15.0, 0.4)
+    old.meta["env_kwargs"] = {"target_radius": 2.0, "field_size": 12.0}
+    old._cache.clear()
+    assert (old.field_size, old.target_radius) == (12.0, 2.0)
+
+
+def test_analysis_uses_only_the_public_policy_contract():
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sources = [os.path.join(root, "sb3_remaster", "analysis", name)
+               for name in os.listdir(os.path.join(root, "sb3_remaster", "analysis")) if name.endswith(".py")]
+    for path in sources + [os.path.join(root, "examples", "paper_results.py")]:
+        text = open(path).read()
+        for pattern in (r"policy\._", r"core\._", r"model\._", r'getattr\(\w*policy, "rnn_type"'):
+            assert not re.search(pattern, text), (path, pattern)
+
+
 def test_segment_midpoints_and_clamp_states():
     np.testing.assert_array_equal(segment_midpoints([10, 20, 31]), [5, 15, 26])
     rec = synthetic_recording(0.0, n_episodes=4)
@@ -309,7 +350,7 @@ def test_record_episodes_callback(tmp_path, mode):
     rec = EpisodeRecording.load(path)
     assert rec.n_episodes >= 2
     assert np.all(rec.episode_index % 2 == 0)
-    assert rec.sequence == "RGB"
+    assert rec.sequence == "RGB" and rec.meta["target_radius"] == 3.0  # the training env's
     for e in range(rec.n_episodes):
         ep = rec.episode(e)
         reaches = ep["reach_steps"][ep["reach_steps"] >= 0]
@@ -424,6 +465,30 @@ def test_clamp_command(model_path, easy_recording_path, tmp_path, level):
     assert states["c"].shape == (3, (12, 6)[level_index]) and int(states["level"]) == level_index
     clamped = EpisodeRecording.load(out / "clamp_episodes_2.npz")  # clamp 2: sub-goal G
     assert np.all(clamped.c[level_index] == states["c"][1][None, :])
+
+
+def test_commands_return_their_results(model_path, easy_recording_path, tmp_path):
+    out = str(tmp_path / "p")
+    result = commands.pca(easy_recording_path, out, episodes=4)
+    assert isinstance(result, commands.PcaResult) and result.n_episodes == 4
+    assert len(open(result.csv_path).read().splitlines()) == 1 + len(result.rows)
+    assert [row["level"] for row in result.variance_rows] == ["low", "high"]
+    clamped = commands.clamp(
+        model_path, level="low", out_dir=str(tmp_path / "c"), env_kwargs=EASY, recording=easy_recording_path,
+        select="completed", episodes=2, scenes=2, max_steps=20,
+    )
+    assert isinstance(clamped, commands.ClampResult) and clamped.level == 0 and clamped.c.shape == (3, 12)
+    assert len(clamped.rows) == 4 and len(clamped.recordings) == 4
+    assert clamped.files[0].endswith("clamp_trajectories.png")
+    assert all(os.path.exists(path) for path in clamped.files)
+    assert clamped.summary_lines()[0].startswith("not clamped")
+    # An input the analysis cannot use: an error, and the command line exits with its message
+    with pytest.raises(commands.AnalysisError, match="--level"):
+        commands.clamp(model_path, level="2", recording=easy_recording_path)
+    with pytest.raises(SystemExit, match="--level must be high, low or 0..1"):
+        main(["clamp", model_path, "--level", "2", "--recording", easy_recording_path])
+    with pytest.raises(commands.AnalysisError, match="completed episodes"):
+        commands.consistency([easy_recording_path], str(tmp_path / "x"), select="all")
 
 
 def test_module_entry_point():

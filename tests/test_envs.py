@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import sb3_remaster  # noqa: F401  (registers the env)
-from sb3_remaster.envs import MAX_EPISODE_STEPS, SequentialTargetsEnv
+from sb3_remaster.envs import ENV_ID, MAX_EPISODE_STEPS, RENDER_COLOURS, SequentialTargetsEnv, check_sequence
 
 # Targets far from the robot's paths used below, so that nothing is scored by accident.
 FAR = {"R": (14.0, 14.0), "G": (1.0, 14.0), "B": (14.0, 1.0)}
@@ -478,6 +478,35 @@ def test_good_sequences(sequence):
 def test_bad_sequence(sequence):
     with pytest.raises(ValueError, match=r"sequence.*'RGB'"):
         SequentialTargetsEnv(sequence=sequence)
+
+
+def test_sequence_check_is_public_and_shared_with_the_protocol():
+    from sb3_remaster.experiments import protocol
+
+    assert check_sequence("GBR") == "GBR"
+    with pytest.raises(ValueError, match=r"^order of the day must be .*'RGB'.*got 'RGX'"):
+        check_sequence("RGX", "order of the day")
+    assert protocol.check_sequence is check_sequence  # one validation of a target order
+    with pytest.raises(ValueError, match="the sequence of phase 2"):
+        protocol.make_protocol([10, 10], sequences=["RGB", "RGBR"])
+
+
+def test_env_id_geometry_and_colours():
+    env = gymnasium.make(ENV_ID, target_radius=1.5, field_size=20.0)
+    assert env.unwrapped.target_radius == 1.5 and env.unwrapped.field_size == 20.0
+    default = SequentialTargetsEnv()
+    assert (default.field_size, default.target_radius) == (15.0, 0.4)
+    with pytest.raises(AttributeError):
+        default.target_radius = 1.0  # read-only
+    env.close()
+    # The rendered targets have the one definition of the colours
+    targets = {"R": (6.0, 6.0), "G": (9.0, 6.0), "B": (7.5, 9.0)}
+    rendering = SequentialTargetsEnv(render_mode="rgb_array")
+    rendering.reset(options={"robot": (1.0, 1.0, 0.0), "targets": targets})
+    image = rendering.render()
+    scale = rendering.render_size / rendering.field_size
+    for colour, (x, y) in targets.items():
+        assert tuple(image[int((rendering.field_size - y) * scale), int(x * scale)]) == RENDER_COLOURS[colour]
 
 
 @pytest.mark.parametrize(

@@ -1,7 +1,7 @@
-"""The regeneration command of docs/results.md (examples/paper_results.py)."""
+"""The regeneration command of docs/results.md (examples/paper_results.py), end to end; its metrics
+and tables are tested in test_reporting.py."""
 
 import csv
-import dataclasses
 import importlib.util
 import math
 from pathlib import Path
@@ -12,7 +12,7 @@ from test_experiments import TINY, TINY_PROTOCOL
 from torch.utils.tensorboard import SummaryWriter
 
 from sb3_remaster.experiments import read_episode_log, run_experiment
-from sb3_remaster.experiments.plotting import load_runs
+from sb3_remaster.experiments.reporting import DIAGNOSTIC_TAGS
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,14 +25,6 @@ def paper_results():
     return module
 
 
-def test_episodes_to_learn(paper_results):
-    success = np.r_[np.zeros(150), np.ones(200)]
-    # the 100-episode rate first reaches 0.8 when 80 of the last 100 are successes: episode 230
-    assert paper_results.episodes_to_learn(success) == 230
-    assert math.isnan(paper_results.episodes_to_learn(np.zeros(500)))
-    assert math.isnan(paper_results.episodes_to_learn(np.ones(50)))  # no full window yet
-
-
 def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     for variant, seed in (("remaster", 0), ("remaster", 1), ("lstm", 0), ("control", 0)):
         assert run_experiment(variant, seed, tmp_path / "runs", protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
@@ -43,7 +35,7 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     writer = SummaryWriter(str(run_dir / "tb"))
     for timesteps, phase in zip(log["timesteps"], log["phase"]):
         if phase != 2:
-            for tag in paper_results.DIAGNOSTIC_TAGS.values():
+            for tag in DIAGNOSTIC_TAGS.values():
                 writer.add_scalar(tag, float(timesteps), int(timesteps))
     writer.close()
     doc = tmp_path / "results.md"
@@ -95,13 +87,3 @@ def test_the_committed_results_regenerate(tmp_path, paper_results):
     assert paper_results.main(["--results", str(results), "--out", str(tmp_path / "out"), "--doc", str(doc),
                                "--skip-analyses"]) == 0
     assert "| ReMASTER |" in doc.read_text()
-
-
-def test_training_diagnostics_only_of_finished_phases(tmp_path, paper_results):
-    assert run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
-    run = dataclasses.replace(load_runs(tmp_path)[0], finished_phases=frozenset({1}))  # as if phase 2 were running
-    steps = np.arange(0, 1000, 4)
-    scalars = {tag: (steps, np.ones(len(steps))) for tag in paper_results.DIAGNOSTIC_TAGS.values()}
-    rows = paper_results.diagnostics_rows([run], {run.run_dir: scalars})
-    assert [row["phase"] for row in rows] == [1]
-    assert paper_results.diagnostics_rows([run], {}) == []  # no TensorBoard logs

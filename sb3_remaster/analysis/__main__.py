@@ -2,56 +2,24 @@
 Command line of the analyses: ``python -m sb3_remaster.analysis {record,consistency,pca,activity,clamp} ...``
 
 Every command that reads episodes takes either recorded episodes (``.npz`` from ``record`` or
-``RecordEpisodesCallback``) or a saved model (``.zip``), which is then recorded first. See
-``docs/analysis.md``.
+``RecordEpisodesCallback``) or a saved model (``.zip``), which is then recorded first. Each command
+is a function of ``sb3_remaster.analysis.commands`` (returning a dataclass); this module only parses
+the options and prints. See ``docs/analysis.md``.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import math
-import os
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
-
-from sb3_remaster.analysis import clamping, consistency, plots
-from sb3_remaster.analysis.recording import EpisodeRecording, record_episodes
-
-
-# ----- helpers -----------------------------------------------------------------------------------
-def write_csv(path: str, rows: Sequence[Mapping[str, Any]], fieldnames: Sequence[str] | None = None) -> str:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    if fieldnames is None:
-        fieldnames = list(dict.fromkeys(key for row in rows for key in row))
-    with open(path, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(fieldnames))
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: _csv_value(row.get(k, "")) for k in fieldnames})
-    return path
-
-
-def _csv_value(value: Any) -> Any:
-    if isinstance(value, float):
-        return "" if math.isnan(value) else f"{value:.6g}"
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return " ".join(str(v) for v in np.asarray(value).reshape(-1).tolist())
-    return value
+from sb3_remaster.analysis import commands
 
 
 def _say(text: str) -> None:
     print(text, flush=True)
-
-
-def load_model(path: str) -> Any:
-    from sb3_remaster import ReMASTER
-
-    return ReMASTER.load(path, device="cpu")
 
 
 def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -61,54 +29,11 @@ def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return kwargs
 
 
-def _record_meta(args: argparse.Namespace) -> dict[str, Any]:
-    meta = {}
-    for key in ("variant", "phase", "agent"):
-        value = getattr(args, key, None)
-        if value is not None:
-            meta[key] = value
-    return meta
-
-
-def load_input(path: str, args: argparse.Namespace) -> EpisodeRecording:
-    """Recorded episodes from a ``.npz``, or recorded now from a saved model (``.zip``)."""
-    if path.endswith(".npz"):
-        return EpisodeRecording.load(path)
-    if not os.path.exists(path) and os.path.exists(path + ".zip"):
-        path += ".zip"
-    model = load_model(path)
-    meta = _record_meta(args)
-    meta.setdefault("agent", os.path.splitext(os.path.basename(path))[0])
-    n = args.record_episodes
-    _say(f"recording {n} episodes of {path} (seed {args.seed}) ...")
-    return record_episodes(
-        model, _env_kwargs(args), n, seed=args.seed, deterministic=args.deterministic, meta=meta
-    )
-
-
-def choose(
-    recording: EpisodeRecording,
-    select: str,
-    last: int | None,
-    minimum: int,
-    allow_all: bool,
-    every: int | None = None,
-) -> tuple[EpisodeRecording, str]:
-    """
-    Episodes for an analysis; ``select="auto"`` takes successful episodes if there are at least
-    ``minimum``, else completed ones, else (where the analysis allows it) all, and says so.
-    """
-    if select != "auto":
-        return recording.select(select, last, every)
-    order = ["successful", "completed"] + (["all"] if allow_all else [])
-    text = ""
-    for which in order:
-        chosen, text = recording.select(which, last, every)
-        if chosen.n_episodes >= minimum:
-            if which != "successful":
-                text += f" (fallback: fewer than {minimum} successful episodes)"
-            return chosen, text
-    return chosen, text + f" (fallback: fewer than {minimum} usable episodes)"
+def _rollout(args: argparse.Namespace, episodes: int) -> commands.Rollout:
+    """How a model given as input is recorded, from the rollout options."""
+    labels = ("variant", "phase", "agent")
+    meta = {key: getattr(args, key) for key in labels if getattr(args, key, None) is not None}
+    return commands.Rollout(episodes, args.seed, _env_kwargs(args), args.deterministic, meta)
 
 
 def _add_input_args(p: argparse.ArgumentParser, many: bool = False) -> None:
@@ -153,252 +78,58 @@ def _add_select_args(p: argparse.ArgumentParser, default_last: int | None = None
 
 # ----- commands ----------------------------------------------------------------------------------
 def cmd_record(args: argparse.Namespace) -> int:
-    model = load_model(args.model)
-    meta = _record_meta(args)
-    meta.setdefault("agent", os.path.splitext(os.path.basename(args.model))[0])
-    rec = record_episodes(
-        model,
-        _env_kwargs(args),
-        args.episodes,
-        seed=args.seed,
-        deterministic=args.deterministic,
-        max_steps=args.max_steps,
-        meta=meta,
-    )
-    path = rec.save(args.out)
-    rows = []
-    for e in range(rec.n_episodes):
-        row = {
-            "episode": int(rec.episode_index[e]),
-            "scene_seed": int(rec.scene_seed[e]),
-            "length": int(rec.lengths[e]),
-            "success": bool(rec.success[e]),
-            "completed": bool(rec.completed[e]),
-            "return": float(rec.rewards[rec.steps(e)].sum()),
-        }
-        for k, letter in enumerate(rec.sequence):
-            row[f"reach_step_{letter}"] = int(rec.reach_steps[e, k])
-        rows.append(row)
-    csv_path = write_csv(path[: -len(".npz")] + "_episodes.csv", rows)
-    _say(
-        f"recorded {rec.n_episodes} episodes of {rec.sequence}: success rate {rec.success.mean():.2f}, "
-        f"completed {rec.completed.mean():.2f}, mean length {rec.lengths.mean():.1f}\n"
-        f"  action std {rec.meta['action_std']:.3g}, neuronal noise x{rec.meta['noise_multiplier']:.3g}\n"
-        f"wrote {path}\nwrote {csv_path}"
-    )
+    result = commands.record(args.model, args.out, _rollout(args, args.episodes), max_steps=args.max_steps)
+    _say(result.summary())
     return 0
 
 
 def cmd_consistency(args: argparse.Namespace) -> int:
-    per_agent = []
-    for path in args.inputs:
-        rec = load_input(path, args)
-        select = args.select
-        chosen_select = select
-        if select == "auto":
-            chosen_select = (
-                "successful"
-                if rec.select("successful", args.last, args.every)[0].n_episodes >= 2
-                else "completed"
-            )
-        elif select == "all":
-            raise SystemExit("consistency needs completed episodes: --select successful, completed or auto")
-        result = consistency.recording_consistency(
-            rec, chosen_select, args.last, args.steps, center=args.center, every=args.every
-        )
-        note = result["selection"] + (
-            " (fallback: fewer than 2 successful)"
-            if select == "auto" and chosen_select != "successful"
-            else ""
-        )
-        for level_name, value in result["levels"].items():  # type: ignore[union-attr]
-            per_agent.append(
-                {
-                    "input": path,
-                    "variant": rec.meta.get("variant", "ReMASTER"),
-                    "phase": str(rec.meta.get("phase", rec.sequence)),
-                    "agent": str(rec.meta.get("agent", os.path.basename(path))),
-                    "level": level_name,
-                    "consistency": value,
-                    "n_episodes": result["n_episodes"],
-                    "selection": note,
-                }
-            )
-        _say(f"{path}: " + ", ".join(f"{k} {v:.3f}" for k, v in result["levels"].items()) + f"  [{note}]")  # type: ignore[union-attr]
-    table = consistency.build_table(per_agent)
-    out = args.out_dir
-    files = [
-        write_csv(os.path.join(out, "consistency_per_agent.csv"), per_agent),
-        write_csv(os.path.join(out, "consistency_table.csv"), table),
-    ]
-    markdown = consistency.table_markdown(table, center=args.center)
-    md_path = os.path.join(out, "consistency_table.md")
-    with open(md_path, "w") as handle:
-        handle.write(markdown)
-    files.append(md_path)
-    files.append(plots.plot_consistency(table, os.path.join(out, "consistency.png")))
-    _say(markdown)
-    _say("wrote " + "\nwrote ".join(files))
+    result = commands.consistency(
+        args.inputs, args.out_dir, _rollout(args, args.record_episodes), args.select, args.last, args.every,
+        args.steps, center=args.center, say=_say,
+    )
+    _say(result.summary())
     return 0
 
 
-def _chosen_for_plot(args: argparse.Namespace, what: str) -> tuple[EpisodeRecording, EpisodeRecording, str]:
-    """The input's recording and its episodes chosen by ``--select/--last/--every`` (all allowed)."""
-    rec = load_input(args.input, args)
-    chosen, text = choose(rec, args.select, args.last, args.episodes, allow_all=True, every=args.every)
-    if chosen.n_episodes == 0:
-        raise SystemExit(f"no episodes to {what}: {text}")
-    return rec, chosen, text
-
-
 def cmd_pca(args: argparse.Namespace) -> int:
-    rec, chosen, text = _chosen_for_plot(args, "analyse")
-    chosen = chosen.subset(np.arange(max(0, chosen.n_episodes - args.episodes), chosen.n_episodes))
-    title = f"PCA of c, {chosen.n_episodes} episodes (sequence {rec.sequence}; {text})"
-    png, rows = plots.plot_pca(chosen, os.path.join(args.out_dir, "pca.png"), title=title)
-    csv_path = write_csv(os.path.join(args.out_dir, "pca.csv"), rows)
-    per_level, _ = plots.pca_rows(chosen)
-    var_rows = [
-        {
-            "level": chosen.level_name(level),
-            "pc1_variance_ratio": float(r[0]),
-            "pc2_variance_ratio": float(r[1]),
-            "selection": text,
-        }
-        for level, (_, r) in per_level.items()
-    ]
-    var_path = write_csv(os.path.join(args.out_dir, "pca_variance.csv"), var_rows)
-    _say(f"PCA on {chosen.n_episodes} episodes ({text})\nwrote {png}\nwrote {csv_path}\nwrote {var_path}")
+    result = commands.pca(
+        args.input, args.out_dir, _rollout(args, args.record_episodes), args.episodes, args.select, args.last,
+        args.every, say=_say,
+    )
+    _say(result.summary())
     return 0
 
 
 def cmd_activity(args: argparse.Namespace) -> int:
-    rec, chosen, text = _chosen_for_plot(args, "show")
-    episodes = list(range(max(0, chosen.n_episodes - args.episodes), chosen.n_episodes))
-    shown = chosen.subset(episodes)
-    neurons = {}
-    for level in range(chosen.n_levels):
-        size = chosen.c[level].shape[1]
-        if args.pick == "variable":  # the most variable over the episodes shown (saturated units say little)
-            order = np.argsort(-shown.c[level].std(axis=0), kind="stable")
-            neurons[level] = sorted(order[: args.neurons].tolist())
-        else:
-            neurons[level] = list(range(min(args.neurons, size)))
-    which = "first" if args.pick == "first" else "most variable"
-    title = (
-        f"Activity of the {which} {args.neurons} neurons per level (sequence {rec.sequence}; {text}); "
-        "dashed: target reached"
+    result = commands.activity(
+        args.input, args.out_dir, _rollout(args, args.record_episodes), args.episodes, args.neurons,
+        args.pick, args.select, args.last, args.every, say=_say,
     )
-    png = plots.plot_activity(
-        chosen, episodes, os.path.join(args.out_dir, "activity.png"), args.neurons, title, neurons=neurons
-    )
-    rows = []
-    for e in episodes:
-        ep = chosen.episode(e)
-        for t in range(len(ep["rewards"])):
-            row: dict[str, Any] = {"episode": ep["episode_index"], "step": t}
-            for level in range(chosen.n_levels):
-                name = chosen.level_name(level).replace(" ", "_")
-                for k in neurons[level]:
-                    row[f"{name}_c{k + 1}"] = float(ep["c"][level][t, k])
-            row.update(
-                a1=float(ep["actions"][t, 0]),
-                a2=float(ep["actions"][t, 1]),
-                x=float(ep["positions"][t, 0]),
-                y=float(ep["positions"][t, 1]),
-                reward=float(ep["rewards"][t]),
-            )
-            rows.append(row)
-    csv_path = write_csv(os.path.join(args.out_dir, "activity.csv"), rows)
-    _say(f"activity of {len(episodes)} episodes ({text})\nwrote {png}\nwrote {csv_path}")
+    _say(result.summary())
     return 0
 
 
-def _parse_level(text: str, n_levels: int) -> int:
-    if text == "high":
-        return n_levels - 1
-    if text == "low":
-        return 0
-    level = int(text)
-    if not 0 <= level < n_levels:
-        raise SystemExit(f"--level must be high, low or 0..{n_levels - 1}")
-    return level
-
-
 def cmd_clamp(args: argparse.Namespace) -> int:
-    model = load_model(args.model)
-    if getattr(model.policy, "rnn_type", "mtsrnn") != "mtsrnn":
-        raise SystemExit("clamping needs an MTSRNN model")
-    level = _parse_level(args.level, model.policy.core.n_levels)
-    env_kwargs = _env_kwargs(args)
-    if args.recording:
-        rec = EpisodeRecording.load(args.recording)
-    else:
-        _say(f"recording {args.record_episodes} episodes for the clamp states ...")
-        rec = record_episodes(
-            model, env_kwargs, args.record_episodes, seed=args.seed, deterministic=args.deterministic
-        )
-    env_kwargs.setdefault("sequence", rec.sequence)
-    chosen, text = choose(rec, args.select, args.last, 1, allow_all=False, every=args.every)
-    if chosen.n_episodes == 0:
-        raise SystemExit(f"no completed episodes to average the clamp states over: {text}")
-    # `chosen` holds successful or completed episodes only, so "completed" keeps them all
-    c_avg, u_avg, n_avg, _ = clamping.average_segment_states(chosen, level, "completed")
-    text = f"{n_avg} episodes: {text}"
-    scenes = clamping.make_scenes(args.episodes, seed=args.scene_seed, env_kwargs=env_kwargs)
-    rows, recordings = clamping.run_clamp_experiment(
-        model,
-        c_avg,
-        u_avg,
-        level,
-        scenes,
-        env_kwargs,
-        seed=args.scene_seed,
+    result = commands.clamp(
+        args.model,
+        level=args.level,
+        out_dir=args.out_dir,
+        env_kwargs=_env_kwargs(args),
+        recording=args.recording,
+        record_episodes=args.record_episodes,
+        seed=args.seed,
         deterministic=args.deterministic,
+        select=args.select,
+        last=args.last,
+        every=args.every,
+        episodes=args.episodes,
+        scenes=args.scenes,
+        scene_seed=args.scene_seed,
         max_steps=args.max_steps,
+        say=_say,
     )
-    out = args.out_dir
-    level_name = rec.level_name(level)
-    for row in rows:
-        row["clamp_states_from"] = text
-    files = [write_csv(os.path.join(out, "clamp_summary.csv"), rows)]
-    states_path = os.path.join(out, "clamp_states.npz")
-    os.makedirs(out, exist_ok=True)
-    np.savez(
-        states_path,
-        c=c_avg.astype(np.float32),
-        u=u_avg.astype(np.float32),
-        level=np.int64(level),
-        sequence=np.array(rec.sequence),
-        n_episodes=np.int64(n_avg),
-    )
-    files.append(states_path)
-    for k, r in enumerate(recordings):
-        files.append(r.save(os.path.join(out, f"clamp_episodes_{k}.npz")))
-    title = (
-        f"{level_name.capitalize()} level (c, u) clamped to its mean at the middle of each sub-goal segment "
-        f"(rows; from {n_avg} episodes), same start scenes (columns); faint: after the first target touched"
-    )
-    files.insert(
-        0,
-        plots.plot_clamp_grid(
-            recordings,
-            rows,
-            os.path.join(out, "clamp_trajectories.png"),
-            args.scenes,
-            title,
-            radius=float(env_kwargs.get("target_radius", plots.TARGET_RADIUS)),
-        ),
-    )
-    for row in rows:
-        _say(
-            f"{row['condition']:<28} first target = clamp target in "
-            f"{100 * row['fraction_first_is_target']:5.1f}% "
-            f"of {row['n_episodes']} (R {row['fraction_first_R']:.2f}, G {row['fraction_first_G']:.2f}, "
-            f"B {row['fraction_first_B']:.2f}, none {row['fraction_first_none']:.2f}); "
-            f"most time near it in {100 * row['fraction_dwell_is_target']:5.1f}%"
-        )
-    _say("wrote " + "\nwrote ".join(files))
+    result.report(_say)
     return 0
 
 
@@ -503,7 +234,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     th.set_num_threads(1)
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except commands.AnalysisError as error:
+        raise SystemExit(str(error)) from None
 
 
 if __name__ == "__main__":

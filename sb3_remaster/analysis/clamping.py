@@ -12,7 +12,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from sb3_remaster.analysis.recording import COLOURS, ENV_ID, EpisodeRecording, record_episodes
+from sb3_remaster.analysis.recording import EpisodeRecording, env_geometry, record_episodes
+from sb3_remaster.envs import COLOURS, ENV_ID
 
 
 def segment_midpoints(reach_steps: Sequence[int]) -> np.ndarray:
@@ -63,10 +64,9 @@ def make_scenes(
     ``min_robot_distance`` (default: the target radius + 0.6) from every target, so that the
     first target reached is a choice.
     """
-    env_kwargs = dict(env_kwargs or {})
+    env = gym.make(ENV_ID, **dict(env_kwargs or {}))
     if min_robot_distance is None:
-        min_robot_distance = float(env_kwargs.get("target_radius", 0.4)) + 0.6
-    env = gym.make(ENV_ID, **env_kwargs)
+        min_robot_distance = env.unwrapped.target_radius + 0.6
     scenes: list[dict[str, Any]] = []
     s = seed
     try:
@@ -88,14 +88,19 @@ def make_scenes(
     return scenes
 
 
-def first_target_reached(positions: np.ndarray, targets: np.ndarray, radius: float = 0.4) -> tuple[str, int]:
+def first_target_reached(
+    positions: np.ndarray, targets: np.ndarray, radius: float | None = None
+) -> tuple[str, int]:
     """
-    The first target the robot ends a step within ``radius`` of (any colour, in or out of
-    sequence), and the step count at which it did; ``("none", -1)`` if it never did.
+    The first target the robot ends a step within ``radius`` (default: the env's target radius) of
+    (any colour, in or out of sequence), and the step count at which it did; ``("none", -1)`` if it
+    never did.
 
     :param positions: (T + 1, 2) positions p_0 .. p_T (p_0, the start, is not checked).
     :param targets: (3, 2) target positions in R, G, B order.
     """
+    if radius is None:
+        radius = env_geometry()["target_radius"]
     d = np.linalg.norm(positions[1:, None, :] - np.asarray(targets)[None, :, :], axis=2)  # (T, 3)
     inside = d < radius
     hits = np.flatnonzero(inside.any(axis=1))
@@ -143,7 +148,7 @@ def run_clamp_experiment(
     env_kwargs = dict(env_kwargs or {})
     sequence = env_kwargs.get("sequence", "RGB")
     if radius is None:
-        radius = float(env_kwargs.get("target_radius", 0.4))
+        radius = env_geometry(env_kwargs)["target_radius"]
     if dwell_distance is None:
         dwell_distance = 2.5 * radius
     conditions: list[tuple[str, str, dict[int, tuple[np.ndarray, np.ndarray]] | None]] = []

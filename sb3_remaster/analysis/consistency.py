@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 
 from sb3_remaster.analysis.recording import EpisodeRecording
+from sb3_remaster.experiments.protocol import PAPER_SEQUENCES
+from sb3_remaster.experiments.reporting import format_mean_sem
 
 N_NORMALISED_STEPS = 30
 
@@ -31,8 +33,8 @@ PAPER_TABLE1: dict[tuple[str, str], tuple[tuple[float, float], ...]] = {
     ("ReMASTER-det.", "low"): ((0.75, 0.05), (0.64, 0.07), (0.71, 0.04)),
     ("LSTM", "single"): ((0.85, 0.20), (0.78, 0.20), (0.54, 0.29)),
 }
-#: The consecutive relearning task's sequence of each phase.
-PHASE_SEQUENCES = {"RGB": 1, "GBR": 2, "BGR": 3}
+#: The consecutive relearning task's phase (1-3) of each sequence.
+PHASE_SEQUENCES = {sequence: index for index, sequence in enumerate(PAPER_SEQUENCES, start=1)}
 
 
 def paper_phase(phase: str) -> int | None:
@@ -169,11 +171,8 @@ def summarise(values: Sequence[float]) -> tuple[float, float, int]:
 
 
 def format_mean_std(mean: float, std: float) -> str:
-    if not np.isfinite(mean):
-        return "n/a"
-    if not np.isfinite(std):
-        return f"{mean:.2f}"
-    return f"{mean:.2f} ± {std:.2f}"
+    """``"0.95 ± 0.02"`` (the std left out where there is none, "n/a" without a mean)."""
+    return format_mean_sem(mean, std, digits=2, missing="n/a")
 
 
 def _level_order(level: str) -> int:

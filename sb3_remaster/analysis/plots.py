@@ -19,13 +19,12 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Rectangle
 
-from sb3_remaster.analysis.recording import COLOURS, EpisodeRecording
+from sb3_remaster.analysis.recording import EpisodeRecording, env_geometry
+from sb3_remaster.envs import COLOUR_NAMES, COLOURS, RENDER_COLOURS
 
-#: Target colours as the env renders them.
-TARGET_COLOURS = {"R": "#dc2828", "G": "#1ea03c", "B": "#2850dc"}
-TARGET_NAMES = {"R": "red", "G": "green", "B": "blue"}
-FIELD_SIZE = 15.0
-TARGET_RADIUS = 0.4
+#: Target colours as the env renders them (``RENDER_COLOURS``), as matplotlib colours.
+TARGET_COLOURS = {letter: "#{:02x}{:02x}{:02x}".format(*rgb) for letter, rgb in RENDER_COLOURS.items()}
+TARGET_NAMES = COLOUR_NAMES
 
 
 def _subplots(*args: Any, figsize: tuple[float, float], **kwargs: Any) -> tuple[Figure, Any]:
@@ -50,13 +49,25 @@ def shade(colour: str, amount: float) -> tuple[float, float, float]:
 
 
 def draw_field(
-    ax: Any, targets: np.ndarray, sequence: str, field: float = FIELD_SIZE, reached: Sequence[int] = ()
+    ax: Any,
+    targets: np.ndarray,
+    sequence: str,
+    field: float | None = None,
+    reached: Sequence[int] = (),
+    radius: float | None = None,
 ) -> None:
-    """The walled field and the three targets (filled circles, numbered by their place in the sequence)."""
+    """The walled field and the three targets (filled circles, numbered by their place in the sequence).
+
+    :param field: Side of the field; ``radius``: of the targets (default: the env's).
+    """
+    if field is None or radius is None:
+        geometry = env_geometry()
+        field = geometry["field_size"] if field is None else field
+        radius = geometry["target_radius"] if radius is None else radius
     ax.add_patch(Rectangle((0, 0), field, field, fill=False, lw=1.2, ec="#3c3c3c"))
     for i, colour in enumerate(COLOURS):
         x, y = targets[i]
-        ax.add_patch(Circle((x, y), TARGET_RADIUS, color=TARGET_COLOURS[colour], alpha=0.85, zorder=3))
+        ax.add_patch(Circle((x, y), radius, color=TARGET_COLOURS[colour], alpha=0.85, zorder=3))
         if colour in sequence:
             ax.annotate(
                 str(sequence.index(colour) + 1),
@@ -76,18 +87,23 @@ def draw_trajectory(
     colour: str = "#303030",
     zoom: bool = True,
     targets: np.ndarray | None = None,
+    field: float | None = None,
 ) -> None:
+    """The robot's path and its start; ``zoom``: the view around it (and ``targets``), else the
+    whole field (side ``field``, default the env's)."""
+    if field is None:
+        field = env_geometry()["field_size"]
     ax.plot(positions[:, 0], positions[:, 1], "-", color=colour, lw=1.0, zorder=2)
     ax.plot(positions[0, 0], positions[0, 1], "s", color="black", ms=6, zorder=5)
     if zoom:
         pts = positions if targets is None else np.concatenate([positions, targets])
         lo, hi = pts.min(axis=0) - 1.0, pts.max(axis=0) + 1.0
         centre, half = (lo + hi) / 2, max(hi - lo) / 2
-        ax.set_xlim(max(centre[0] - half, -0.5), min(centre[0] + half, FIELD_SIZE + 0.5))
-        ax.set_ylim(max(centre[1] - half, -0.5), min(centre[1] + half, FIELD_SIZE + 0.5))
+        ax.set_xlim(max(centre[0] - half, -0.5), min(centre[0] + half, field + 0.5))
+        ax.set_ylim(max(centre[1] - half, -0.5), min(centre[1] + half, field + 0.5))
     else:
-        ax.set_xlim(-0.5, FIELD_SIZE + 0.5)
-        ax.set_ylim(-0.5, FIELD_SIZE + 0.5)
+        ax.set_xlim(-0.5, field + 0.5)
+        ax.set_ylim(-0.5, field + 0.5)
 
 
 def target_legend_handles(
@@ -165,8 +181,8 @@ def plot_activity(
                 axes[row, col].axvline(r, ls="--", lw=1.0, color=TARGET_COLOURS[seq[k]])
             axes[row, col].set_xlim(-0.5, max(length - 0.5, 1))
         ax = axes[n_levels + 1, col]
-        draw_field(ax, ep["targets"], seq)
-        draw_trajectory(ax, ep["positions"], targets=ep["targets"])
+        draw_field(ax, ep["targets"], seq, recording.field_size, radius=recording.target_radius)
+        draw_trajectory(ax, ep["positions"], targets=ep["targets"], field=recording.field_size)
         ax.set_xlabel("x")
         ax.set_ylabel("y")
     for row in range(n_levels):
@@ -298,9 +314,10 @@ def plot_clamp_grid(
     path: str,
     n_scenes: int = 5,
     title: str = "",
-    radius: float = TARGET_RADIUS,
+    radius: float | None = None,
 ) -> str:
-    """Figure 5: rows = clamp conditions, columns = the same start scenes; trajectory and targets per cell."""
+    """Figure 5: rows = clamp conditions, columns = the same start scenes; trajectory and targets per
+    cell. ``radius``: that of reaching a target (default: the recordings' env's)."""
     from sb3_remaster.analysis.clamping import first_target_reached
 
     n_rows = len(recordings)
@@ -320,8 +337,10 @@ def plot_clamp_grid(
         for j in range(n_cols):
             ax = axes[i, j]
             ep = rec.episode(j)
-            draw_field(ax, ep["targets"], seq)
-            first, step = first_target_reached(ep["positions"], ep["targets"], radius)
+            draw_field(ax, ep["targets"], seq, rec.field_size, radius=rec.target_radius)
+            first, step = first_target_reached(
+                ep["positions"], ep["targets"], rec.target_radius if radius is None else radius
+            )
             # Solid up to the first target touched, faint afterwards
             cut = len(ep["positions"]) if step < 0 else step + 1
             ax.plot(
@@ -332,7 +351,7 @@ def plot_clamp_grid(
                 lw=0.8,
                 alpha=0.25,
             )
-            draw_trajectory(ax, ep["positions"][:cut], colour="#303030", zoom=False)
+            draw_trajectory(ax, ep["positions"][:cut], colour="#303030", zoom=False, field=rec.field_size)
             centre, half = views[j]
             ax.set_xlim(centre[0] - half, centre[0] + half)
             ax.set_ylim(centre[1] - half, centre[1] + half)

@@ -10,7 +10,11 @@ Conventions (the same as the authors' recorded ``.mat`` files, ``shared/spec/ori
   step. ``positions`` and ``headings`` have one more row per episode (``p_0 ... p_T``).
 - ``reach_steps[e, k]`` is the step ``t`` whose action reached the ``k``-th target of the sequence
   (its reward is ``rewards[t]``), or -1. In a completed episode the last reach is the last step.
-- For the LSTM (one level) ``c0`` is its output ``h`` and ``u0`` its cell state.
+- ``c`` of a level is the core's state tensor that is the level's output
+  (``policy.core.level_output_state_names()``), ``u`` the MTSRNN's pre-activation state ``u_l``;
+  for the LSTM (one level) ``c0`` is its output ``h`` and ``u0`` its cell state ``c``.
+- ``meta`` holds, besides the labels, the env's ``field_size`` and ``target_radius`` (recordings
+  written before they were stored: the env's values for the recorded ``env_kwargs``).
 
 Storage: one ``.npz`` file, plain arrays only (no pickle). Ragged per-step arrays are concatenated
 over episodes; ``episode_offsets`` (``n_episodes + 1``) delimits them, and the position arrays use
@@ -30,10 +34,9 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_remaster.envs.sequential_targets import COLOURS  # registers SequentialTargets-v0 too
+from sb3_remaster.envs import COLOURS, ENV_ID, SequentialTargetsEnv
 
 FORMAT_VERSION = 1
-ENV_ID = "SequentialTargets-v0"
 
 Clamp = Mapping[int, tuple[Any, Any]]
 
@@ -43,10 +46,25 @@ def _policy_of(model: Any) -> Any:
     return getattr(model, "policy", model)
 
 
+def _episodes_done(model: Any, default: int) -> int:
+    """The episodes the model has trained (SB3's counter; ``default`` for a bare policy)."""
+    # SB3 has no public accessor for its episode counter
+    return int(getattr(model, "_episode_num", default))
+
+
+def env_geometry(env_kwargs: Mapping[str, Any] | None = None) -> dict[str, float]:
+    """The env's ``field_size`` and ``target_radius`` with these arguments (``gym.make(ENV_ID, ...)``)."""
+    env = SequentialTargetsEnv(**dict(env_kwargs or {}))
+    try:
+        return {"field_size": float(env.field_size), "target_radius": float(env.target_radius)}
+    finally:
+        env.close()
+
+
 def describe_variant(model: Any) -> str:
     """The paper's name of the model's variant: ReMASTER, ReMASTER-single V, ReMASTER-det. or LSTM."""
     policy = _policy_of(model)
-    if getattr(policy, "rnn_type", "mtsrnn") == "lstm":
+    if policy.rnn_type == "lstm":
         return "LSTM"
     if getattr(model, "single_value", False):
         return "ReMASTER-single V"
@@ -118,6 +136,23 @@ class EpisodeRecording:
 
     def level_name(self, level: int) -> str:
         return level_names(self.n_levels)[level]
+
+    def _geometry(self, key: str) -> float:
+        if key in self.meta:
+            return float(self.meta[key])
+        if "geometry" not in self._cache:  # a recording from before the env's geometry was stored
+            self._cache["geometry"] = env_geometry(self.meta.get("env_kwargs"))
+        return self._cache["geometry"][key]
+
+    @property
+    def field_size(self) -> float:
+        """Side of the recorded env's square field."""
+        return self._geometry("field_size")
+
+    @property
+    def target_radius(self) -> float:
+        """The recorded env's target radius: a target is reached strictly within it."""
+        return self._geometry("target_radius")
 
     def steps(self, episode: int) -> slice:
         return slice(int(self.episode_offsets[episode]), int(self.episode_offsets[episode + 1]))
@@ -333,7 +368,7 @@ def base_meta(model: Any, sequence: str, **extra: Any) -> dict[str, Any]:
     policy = _policy_of(model)
     meta: dict[str, Any] = dict(
         sequence=sequence,
-        rnn_type=getattr(policy, "rnn_type", "mtsrnn"),
+        rnn_type=policy.rnn_type,
         level_sizes=[int(s) for s in policy.core.level_sizes],
         timescales=[float(t) for t in policy.core.timescales],
         obs_dim=int(np.prod(policy.observation_space.shape)),
@@ -341,7 +376,7 @@ def base_meta(model: Any, sequence: str, **extra: Any) -> dict[str, Any]:
         variant=describe_variant(model),
         phase=sequence,
         agent=str(getattr(model, "seed", None)),
-        training_episodes=int(getattr(model, "_episode_num", -1)),
+        training_episodes=_episodes_done(model, -1),
         training_timesteps=int(getattr(model, "num_timesteps", -1)),
         clamp_level=-1,
     )
@@ -349,28 +384,41 @@ def base_meta(model: Any, sequence: str, **extra: Any) -> dict[str, Any]:
     return meta
 
 
-def _heads(policy: Any, level_outputs: Sequence[th.Tensor]) -> tuple[np.ndarray, np.ndarray]:
-    """Policy means and per-level values from every level's output c, as the policy computes them."""
-    with th.no_grad():
-        means = th.tanh(policy.action_head(level_outputs[0]))
-        values = th.stack(
-            [head(out).squeeze(-1) for head, out in zip(policy.value_heads, level_outputs)], dim=-1
-        )
-    return means.cpu().numpy(), values.cpu().numpy()
+def _level_state_names(policy: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The names of the core's state tensors that are each level's c (its output) and u (the
+    MTSRNN's pre-activation ``u_l``; the LSTM's cell state)."""
+    core = policy.core
+    outputs = tuple(core.level_output_state_names())
+    if policy.rnn_type == "mtsrnn":
+        inner = tuple(f"u_{level + 1}" for level in range(core.n_levels))
+    else:
+        inner = tuple(name for name in core.state_names if name not in outputs)
+    return outputs, inner
 
 
-def _split_state(state: Sequence[th.Tensor], n_levels: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """(c per level, u per level) from a core state: MTSRNN ``(c1, u1, c2, u2, ...)``, LSTM ``(h, cell)``."""
-    arrays = [s.detach().cpu().numpy() for s in state]
-    return [arrays[2 * level] for level in range(n_levels)], [
-        arrays[2 * level + 1] for level in range(n_levels)
+def level_states(policy: Any, state: Sequence[th.Tensor]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(c per level, u per level) of a state of the policy's core, as arrays (batch, size_l)."""
+    named = policy.core.named_state(state)
+    outputs, inner = _level_state_names(policy)
+    return [named[name].detach().cpu().numpy() for name in outputs], [
+        named[name].detach().cpu().numpy() for name in inner
     ]
+
+
+def _heads(policy: Any, state: Sequence[th.Tensor]) -> tuple[np.ndarray, np.ndarray]:
+    """Policy means (batch, action_dim) and per-level values (batch, n_levels) that the policy
+    computes from a state of its core (each level's output)."""
+    named = policy.core.named_state(state)
+    outputs, _ = _level_state_names(policy)
+    with th.no_grad():
+        values, means = policy.heads([named[name][None] for name in outputs])  # one step
+    return means[0].cpu().numpy(), values[:, 0].T.cpu().numpy()
 
 
 def _clamp_tensors(clamp: Clamp | None, policy: Any) -> dict[int, tuple[th.Tensor, th.Tensor]] | None:
     if not clamp:
         return None
-    if getattr(policy, "rnn_type", "mtsrnn") != "mtsrnn":
+    if policy.rnn_type != "mtsrnn":
         raise ValueError("clamping needs the MTSRNN core (the LSTM has no levels to hold)")
     n_levels = policy.core.n_levels
     out = {}
@@ -452,6 +500,7 @@ def record_episodes(
     batch_size = max(1, min(int(batch_size), n_episodes))
     envs = [gym.make(ENV_ID, **env_kwargs) for _ in range(batch_size)]
     sequence = envs[0].unwrapped.sequence
+    geometry = {"field_size": envs[0].unwrapped.field_size, "target_radius": envs[0].unwrapped.target_radius}
     episodes: list[dict[str, Any]] = []
     policy.set_training_mode(False)
     try:
@@ -499,6 +548,7 @@ def record_episodes(
         seed=int(seed),
         clamp_level=-1 if not clamp else int(next(iter(clamp))),
         max_steps=-1 if max_steps is None else int(max_steps),
+        **geometry,
     )
     info.update(meta or {})
     return EpisodeRecording.from_episodes(episodes, info)
@@ -539,7 +589,7 @@ def _record_batch(
             )
         mean = means[0].cpu().numpy().astype(np.float64)
         value = values[:, 0].T.cpu().numpy()
-        c_levels, u_levels = _split_state(state, n_levels)
+        c_levels, u_levels = level_states(policy, state)
         scaled = mean if (deterministic or std == 0.0) else mean + std * rng.standard_normal(mean.shape)
         action = policy.unscale_action(scaled)
         if clip_actions:
@@ -627,7 +677,7 @@ class RecordEpisodesCallback(BaseCallback):
     saved every 50th episode.
 
     ``mode="training"`` (default) keeps the training episode itself: its c and u are the rollout
-    state that produced each action (``model._next_rollout_state``), its actions the executed ones
+    state that produced each action (``model.acting_inputs``), its actions the executed ones
     (with the training's OU exploration) and no extra env steps are spent. This is what the paper
     analysed ("the last 1,000 episodes of each phase", "episodes 11000, 11100, ..."). The episode in
     progress when ``learn`` starts is skipped if it did not start with this call.
@@ -680,8 +730,10 @@ class RecordEpisodesCallback(BaseCallback):
         self.episodes: list[dict[str, Any]] = []
         self._unsaved = 0
         self._current: list[dict[str, Any] | None] = []
+        self._reset_infos: list[dict[str, Any]] | None = None
         self._episode_counter = 0
         self._env_kwargs: dict[str, Any] = {}
+        self._geometry: dict[str, float] = {}
 
     def _env_sequence(self) -> str:
         if self.sequence is not None:
@@ -691,21 +743,33 @@ class RecordEpisodesCallback(BaseCallback):
         except Exception:  # noqa: BLE001  (an env without the attribute)
             return "RGB"
 
+    def _env_geometry(self) -> dict[str, float]:
+        try:
+            return {key: float(self.training_env.get_attr(key)[0]) for key in ("field_size", "target_radius")}
+        except Exception:  # noqa: BLE001  (an env without the attributes)
+            return env_geometry({"sequence": self.sequence})
+
     def _on_training_start(self) -> None:
         self.sequence = self._env_sequence()
         self._env_kwargs = {"sequence": self.sequence}
-        self._episode_counter = int(self.model._episode_num)
+        self._geometry = self._env_geometry()
+        self._episode_counter = _episodes_done(self.model, 0)
         n_envs = self.training_env.num_envs
-        starts = np.asarray(getattr(self.model, "_last_episode_starts", np.ones(n_envs)), dtype=bool).reshape(
-            -1
-        )
         reset_infos = getattr(self.training_env, "reset_infos", None)
         self._n_levels = self.model.policy.core.n_levels
-        self._current = []
-        for i in range(n_envs):
-            info = reset_infos[i] if reset_infos is not None and i < len(reset_infos) else {}
-            valid = bool(starts[i]) if i < len(starts) else False
-            self._current.append(self._start(info) if valid else None)
+        # The episodes in progress are known at the first step (``acting_inputs``): keep the infos
+        # of their starts until then (the env may reset one in that step)
+        infos = list(reset_infos) if reset_infos is not None else []
+        self._reset_infos = [dict(infos[i]) if i < len(infos) else {} for i in range(n_envs)]
+        self._current = [None] * n_envs
+
+    def _begin_recording(self, episode_starts: np.ndarray) -> None:
+        """At the first step of ``learn``: start recording the episodes that start with it."""
+        starts = np.asarray(episode_starts, dtype=bool).reshape(-1)
+        infos, self._reset_infos = self._reset_infos or [], None
+        self._current = [
+            self._start(info) if i < len(starts) and starts[i] else None for i, info in enumerate(infos)
+        ]
 
     def _start(self, info: Mapping[str, Any]) -> dict[str, Any]:
         return _new_episode(info, self._n_levels, -1, -1)
@@ -716,10 +780,13 @@ class RecordEpisodesCallback(BaseCallback):
         if self.mode == "training":
             rewards = self.locals["rewards"]
             actions = np.asarray(self.locals["actions"], dtype=np.float64)
-            state = self.model._next_rollout_state  # the state that produced this step's action
-            c_levels, u_levels = _split_state(state, self._n_levels)
-            means, values = _heads(self.model.policy, [tensor for tensor in state[0::2]])
-            obs = self.model._last_obs  # not yet moved on (done in _store_transition, after callbacks)
+            # The observation, episode starts and state behind this step's action
+            acting = self.model.acting_inputs
+            if self._reset_infos is not None:
+                self._begin_recording(acting.episode_starts)
+            c_levels, u_levels = level_states(self.model.policy, acting.states)
+            means, values = _heads(self.model.policy, acting.states)
+            obs = acting.observations
             for i, ep in enumerate(self._current):
                 if ep is None:
                     continue
@@ -776,6 +843,7 @@ class RecordEpisodesCallback(BaseCallback):
             self.model,
             self.sequence or "RGB",
             source=f"RecordEpisodesCallback(mode={self.mode!r}), every {self.every_k_episodes} episodes",
+            **(self._geometry or env_geometry({"sequence": self.sequence or "RGB"})),
         )
         meta.update(self.extra_meta)
         return EpisodeRecording.from_episodes(self.episodes, meta)

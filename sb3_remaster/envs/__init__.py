@@ -2,16 +2,32 @@
 
 import gymnasium
 
-from sb3_remaster.envs.sequential_targets import SequentialTargetsEnv
+from sb3_remaster.envs.sequential_targets import (
+    COLOUR_NAMES,
+    COLOURS,
+    RENDER_COLOURS,
+    SequentialTargetsEnv,
+    check_sequence,
+)
 
+#: The gymnasium id of the sequential target-reaching task (``gymnasium.make(ENV_ID, sequence=...)``).
+ENV_ID = "SequentialTargets-v0"
 # Truncation at 128 steps is gymnasium's TimeLimit, so SB3 sees `TimeLimit.truncated` and bootstraps.
 MAX_EPISODE_STEPS = 128
 
-if "SequentialTargets-v0" not in gymnasium.registry:
+if ENV_ID not in gymnasium.registry:
     gymnasium.register(
-        id="SequentialTargets-v0",
+        id=ENV_ID,
         entry_point="sb3_remaster.envs.sequential_targets:SequentialTargetsEnv",
         max_episode_steps=MAX_EPISODE_STEPS,
     )
 
-__all__ = ["MAX_EPISODE_STEPS", "SequentialTargetsEnv"]
+__all__ = [
+    "COLOURS",
+    "COLOUR_NAMES",
+    "ENV_ID",
+    "MAX_EPISODE_STEPS",
+    "RENDER_COLOURS",
+    "SequentialTargetsEnv",
+    "check_sequence",
+]

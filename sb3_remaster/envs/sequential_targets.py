@@ -21,7 +21,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-__all__ = ["COLOURS", "SequentialTargetsEnv"]
+__all__ = ["COLOURS", "COLOUR_NAMES", "RENDER_COLOURS", "SequentialTargetsEnv", "check_sequence"]
 
 #: Colour letters in observation order. The observation always lists R, G, B in this order,
 #: whatever the rewarded sequence.
@@ -30,8 +30,12 @@ COLOURS = ("R", "G", "B")
 _TWO_PI = 2.0 * math.pi
 _INF = math.inf
 
-# Rendering colours (RGB, uint8).
-_RENDER_COLOURS = {"R": (220, 40, 40), "G": (30, 160, 60), "B": (40, 80, 220)}
+#: The targets' colours as the env renders them (RGB, uint8): the one definition, which the
+#: analysis figures use too.
+RENDER_COLOURS = {"R": (220, 40, 40), "G": (30, 160, 60), "B": (40, 80, 220)}
+#: The colour each letter stands for.
+COLOUR_NAMES = {"R": "red", "G": "green", "B": "blue"}
+# Other rendering colours (RGB, uint8).
 _BACKGROUND = (245, 245, 240)
 _TARGET_AREA = (228, 228, 222)
 _WALL = (60, 60, 60)
@@ -40,7 +44,15 @@ _ROBOT = (30, 30, 30)
 _HEADING = (250, 200, 40)
 
 
-def _check_sequence(sequence: Any) -> str:
+def check_sequence(sequence: Any, name: str = "sequence") -> str:
+    """
+    A target order: a string of 1 to 3 distinct letters from ``COLOURS`` (the env's ``sequence``
+    and every protocol phase's); raises ``ValueError`` otherwise.
+
+    :param sequence: The value to check.
+    :param name: What it is, for the error message.
+    :return: ``sequence``.
+    """
     if (
         not isinstance(sequence, str)
         or not 1 <= len(sequence) <= 3
@@ -48,7 +60,7 @@ def _check_sequence(sequence: Any) -> str:
         or len(set(sequence)) != len(sequence)
     ):
         raise ValueError(
-            "sequence must be a string of 1 to 3 distinct letters from 'RGB' in the order to reach "
+            f"{name} must be a string of 1 to 3 distinct letters from 'RGB' in the order to reach "
             f"them, e.g. 'RGB', 'GBR', 'BGR', 'RG' or 'R'; got {sequence!r}"
         )
     return sequence
@@ -204,7 +216,7 @@ class SequentialTargetsEnv(gymnasium.Env):
         success_steps: int = 50,
     ) -> None:
         super().__init__()
-        self._sequence = _check_sequence(sequence)
+        self._sequence = check_sequence(sequence)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -291,6 +303,16 @@ class SequentialTargetsEnv(gymnasium.Env):
     def success_steps(self) -> int:
         """Completing the sequence within this many steps counts as success."""
         return self._success_steps
+
+    @property
+    def field_size(self) -> float:
+        """Side of the square field ``[0, field_size]^2``."""
+        return self._field
+
+    @property
+    def target_radius(self) -> float:
+        """A target is reached when the robot ends a step at a distance strictly below this."""
+        return self._target_radius
 
     # ------------------------------------------------------------------ reset
 
@@ -618,7 +640,7 @@ class SequentialTargetsEnv(gymnasium.Env):
         radius = self._target_radius * scale
         for i, colour in enumerate(COLOURS):
             cx, cy = to_px(self._tx[i], self._ty[i])
-            _draw_disk(img, cx, cy, radius, _RENDER_COLOURS[colour])
+            _draw_disk(img, cx, cy, radius, RENDER_COLOURS[colour])
             if colour in reached:
                 _draw_disk(img, cx, cy, 0.55 * radius, _TARGET_AREA)
 

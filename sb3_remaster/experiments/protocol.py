@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_remaster.envs.sequential_targets import check_sequence  # the env's validation of a target order
+
 #: The paper's phases: RGB for 12,000 episodes, then GBR and BGR for 3,000 each.
 PAPER_SEQUENCES: tuple[str, ...] = ("RGB", "GBR", "BGR")
 PAPER_EPISODES: tuple[int, ...] = (12_000, 3_000, 3_000)
@@ -96,20 +98,6 @@ class Protocol:
         return cls(tuple(Phase.from_dict(phase) for phase in data["phases"]))
 
 
-def check_sequence(sequence: str) -> str:
-    """A target order: 1 to 3 distinct letters from R, G, B."""
-    if (
-        not isinstance(sequence, str)
-        or not 1 <= len(sequence) <= 3
-        or any(letter not in "RGB" for letter in sequence)
-        or len(set(sequence)) != len(sequence)
-    ):
-        raise ValueError(
-            f"a phase sequence is 1 to 3 distinct letters from 'RGB' (e.g. 'GBR'), got {sequence!r}"
-        )
-    return sequence
-
-
 def make_protocol(
     episodes: Sequence[int] | None = None,
     sequences: Sequence[str] | None = None,
@@ -152,7 +140,8 @@ def make_protocol(
         decay = float(decay)
         if not decay > 0:
             raise ValueError(f"decay_episodes must be > 0 (inf: no decay), got {decay!r} for phase {index}")
-        phases.append(Phase(index, check_sequence(sequence), int(budget), decay))
+        sequence = check_sequence(sequence, f"the sequence of phase {index}")
+        phases.append(Phase(index, sequence, int(budget), decay))
     return Protocol(tuple(phases))
 
 
