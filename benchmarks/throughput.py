@@ -33,9 +33,9 @@ from stable_baselines3.common.env_util import make_vec_env
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from reference_update import make_plain, plain_update  # noqa: E402
 
-from sb3_remaster import ReMASTER  # noqa: E402
+from sb3_remaster import ReMASTER
+from sb3_remaster.envs import ENV_ID  # noqa: E402
 
-ENV_ID = "SequentialTargets-v0"
 
 
 class TimeAfterWarmup(BaseCallback):

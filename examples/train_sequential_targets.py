@@ -60,7 +60,7 @@ def main() -> None:
     elapsed = time.perf_counter() - start
     train_success = float(np.mean(model.ep_success_buffer)) if model.ep_success_buffer else float("nan")
     print(
-        f"trained on {sequence!r}: {model.num_timesteps} steps, {model._episode_num} episodes, {elapsed:.0f} s; "
+        f"trained on {sequence!r}: {model.num_timesteps} steps, {model.episode_num} episodes, {elapsed:.0f} s; "
         f"success rate over the last {len(model.ep_success_buffer)} training episodes: {train_success:.2f}"
     )
 

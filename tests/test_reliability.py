@@ -30,7 +30,7 @@ def test_a_fast_fall_is_a_collapse_a_slow_one_is_not():
     good, bad = np.ones(300, dtype=int), np.zeros(300, dtype=int)
     # From 100% to 0% at once: the 100-episode rate is < 0.25 76 episodes after the fall
     (collapse,) = find_collapses(np.concatenate([good, bad]))
-    assert collapse == 300 + 75
+    assert collapse.end == 300 + 75 and collapse.start == 300 + 24  # last window of >= 75% success
     # A slow decline: the rate takes far more than 150 episodes to go from 0.75 to 0.25
     rng = np.random.default_rng(0)
     slow = (rng.random(3000) < np.linspace(1.0, 0.0, 3000)).astype(int)
@@ -75,3 +75,30 @@ def test_summary_reads_runs_of_both_roots(tmp_path):
     assert rows[1]["final_success"] == "" and rows[1]["collapses"] == 1 and rows[1]["episodes"] == 1000
     write_summary(rows, tmp_path / "study/summary.csv")
     assert (tmp_path / "study/summary.csv").read_text().splitlines()[0] == ",".join(SUMMARY_COLUMNS)
+
+
+def test_collapse_timeline_bins_the_logged_diagnostics_around_each_collapse(tmp_path):
+    from stable_baselines3.common.logger import configure
+
+    from sb3_remaster.experiments.reliability import collapse_timeline, plot_collapse_diagnostics
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    success = [1] * 1000 + [0] * 400
+    # 10 env steps per episode; the saturation diagnostic jumps 100 episodes before the fall
+    lines = ["phase,success,timesteps"] + [f"1,{s},{10 * (i + 1)}" for i, s in enumerate(success)]
+    (run_dir / "episodes.csv").write_text("\n".join(lines) + "\n")
+    logger = configure(str(run_dir / "tb"), ["tensorboard"])
+    for episode in range(0, 1400, 10):
+        logger.record("train/mean_saturation_dim_0", 0.9 if episode >= 900 else 0.1)
+        logger.dump(step=10 * (episode + 1))
+    logger.close()
+    rows = collapse_timeline(run_dir, tags=["train/mean_saturation_dim_0"], bins=((-500, -150), (-150, 0), (0, 150)))
+    (collapse,) = {row["start"] for row in rows}
+    assert collapse == 1000 + 24
+    by_bin = {row["bin"]: row["train/mean_saturation_dim_0"] for row in rows}
+    assert by_bin["-500..-150"] == pytest.approx(0.1)  # episodes 524-873: before the jump
+    assert 0.1 < by_bin["-150..0"] < 0.9  # 874-1023: the jump is inside
+    assert by_bin["0..150"] == pytest.approx(0.9)
+    plot_collapse_diagnostics({"run": run_dir}, tmp_path / "fig.png", tags=["train/mean_saturation_dim_0"])
+    assert (tmp_path / "fig.png").stat().st_size > 1000

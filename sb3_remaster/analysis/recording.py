@@ -47,9 +47,8 @@ def _policy_of(model: Any) -> Any:
 
 
 def _episodes_done(model: Any, default: int) -> int:
-    """The episodes the model has trained (SB3's counter; ``default`` for a bare policy)."""
-    # SB3 has no public accessor for its episode counter
-    return int(getattr(model, "_episode_num", default))
+    """The episodes the model has trained (``ReMASTER.episode_num``; ``default`` for a bare policy)."""
+    return int(getattr(model, "episode_num", default))
 
 
 def env_geometry(env_kwargs: Mapping[str, Any] | None = None) -> dict[str, float]:

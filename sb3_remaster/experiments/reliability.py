@@ -23,11 +23,18 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from sb3_remaster.experiments.protocol import make_protocol, parse_seeds
+from sb3_remaster.experiments.reporting import (
+    FINAL_EPISODES,
+    final_success,
+    load_training_scalars,
+    moving_average,
+    write_csv,
+)
 
 #: Where the study's runs go, and where the paper-settings seeds of the reproduction already are.
 RELIABILITY_ROOT = Path("results/reliability")
@@ -91,34 +98,35 @@ def get_arm(name: str) -> Arm:
 def rolling_success(success: np.ndarray, window: int = 100) -> np.ndarray:
     """Success over the last ``window`` episodes, at each episode from the ``window``-th on (0-based
     entry i covers episodes i .. i + window - 1)."""
-    success = np.asarray(success, dtype=float)
-    if len(success) < window:
-        return np.zeros(0)
-    sums = np.cumsum(np.concatenate([[0.0], success]))
-    return (sums[window:] - sums[:-window]) / window
+    return moving_average(success, window)[window - 1 :]
+
+
+class Collapse(NamedTuple):
+    """One collapse; episodes 0-based within the phase, each the last episode of a window."""
+
+    start: int  # the last window at >= high success before the fall
+    end: int  # the first window at < low success
 
 
 def find_collapses(
     success: np.ndarray, high: float = 0.75, low: float = 0.25, within: int = 150, window: int = 100
-) -> list[int]:
+) -> list[Collapse]:
     """
     Collapses of a run: the ``window``-episode success falls from ``>= high`` to ``< low`` within
     ``within`` episodes. A further collapse counts only after the rate is back at ``>= high``.
 
     :param success: Per-episode success (0/1) of one phase, in order.
-    :return: For each collapse, the episode (0-based, within the phase) that ends the first window
-        below ``low``.
+    :return: The collapses, in order.
     """
     rate = rolling_success(success, window)
-    collapses: list[int] = []
+    collapses: list[Collapse] = []
     last_high: int | None = None  # most recent window end at >= high, since the last collapse
-    armed = True
     for i, value in enumerate(rate):
         if value >= high:
-            last_high, armed = i, True
-        elif value < low and armed and last_high is not None and i - last_high <= within:
-            collapses.append(i + window - 1)
-            armed, last_high = False, None
+            last_high = i
+        elif value < low and last_high is not None and i - last_high <= within:
+            collapses.append(Collapse(last_high + window - 1, i + window - 1))
+            last_high = None
     return collapses
 
 
@@ -140,7 +148,9 @@ def phase1_success(run_dir: Path) -> np.ndarray:
         return np.array([int(row["success"]) for row in csv.DictReader(handle) if row["phase"] == "1"], dtype=int)
 
 
-def summarize(root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT, last: int = 1000) -> list[dict[str, Any]]:
+def summarize(
+    root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT, last: int = FINAL_EPISODES
+) -> list[dict[str, Any]]:
     """One row per run (``SUMMARY_COLUMNS``); ``final_success`` is over the last ``last`` episodes and
     empty for a run that has not finished phase 1."""
     rows = []
@@ -153,20 +163,16 @@ def summarize(root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT
                 "arm": arm,
                 "seed": seed,
                 "episodes": len(success),
-                "final_success": f"{np.mean(success[-last:]):.4f}" if finished else "",
+                "final_success": f"{final_success(success, last):.4f}" if finished else "",
                 "collapses": len(collapses),
-                "first_collapse_episode": collapses[0] if collapses else "",
+                "first_collapse_episode": collapses[0].end if collapses else "",
             }
         )
     return rows
 
 
 def write_summary(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=SUMMARY_COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(path, rows, SUMMARY_COLUMNS)
 
 
 def fisher_exact(a: int, b: int, c: int, d: int) -> float:
@@ -185,6 +191,98 @@ def fisher_exact(a: int, b: int, c: int, d: int) -> float:
     observed = probability(a)
     support = range(max(0, row1 + col1 - n), min(row1, col1) + 1)
     return min(1.0, sum(p for p in map(probability, support) if p <= observed * (1 + 1e-9)))
+
+
+# ----- diagnostics around collapses ---------------------------------------------------------------
+#: The update diagnostics the runs log (README, "Watching a run in TensorBoard").
+DIAGNOSTIC_TAGS = (
+    "train/mean_saturation_dim_0",
+    "train/mean_saturation_dim_1",
+    "train/actor_target_distance",
+    "train/critic_grad_norm",
+    "train/actor_grad_norm",
+    "rollout/actions_out_of_bounds",
+    "train/rho_mean",
+    "train/rho_clipped_fraction",
+)
+#: Episode ranges relative to a collapse's start, [lo, hi)
+TIMELINE_BINS = ((-1000, -500), (-500, -150), (-150, 0), (0, 150), (150, 500))
+
+
+def episode_timesteps(run_dir: Path, phase: int = 1) -> np.ndarray:
+    """Env steps of the run at the end of each episode of ``phase`` (``episodes.csv``)."""
+    with open(run_dir / "episodes.csv", newline="") as handle:
+        return np.array([int(row["timesteps"]) for row in csv.DictReader(handle) if row["phase"] == str(phase)])
+
+
+def collapse_timeline(
+    run_dir: Path, tags: Sequence[str] = DIAGNOSTIC_TAGS, bins: Sequence[tuple[int, int]] = TIMELINE_BINS
+) -> list[dict[str, Any]]:
+    """
+    Each diagnostic's mean over the dumps in episode ranges around every collapse of a run's phase
+    1, to tell whether it moves before, with or after the fall.
+
+    :return: One row per (collapse, bin): ``collapse`` (its index), ``start``, ``bin`` ("lo..hi"
+        episodes from the start) and the mean of each tag (NaN where no dump falls in the bin).
+    """
+    collapses = find_collapses(phase1_success(run_dir))
+    if not collapses:
+        return []
+    steps = episode_timesteps(run_dir)
+    scalars = load_training_scalars(run_dir, tags)
+    rows = []
+    for index, collapse in enumerate(collapses):
+        for lo, hi in bins:
+            first, last = max(collapse.start + lo, 0), min(collapse.start + hi, len(steps)) - 1
+            row: dict[str, Any] = {"collapse": index, "start": collapse.start, "bin": f"{lo}..{hi}"}
+            for tag in tags:
+                x, y = scalars.get(tag, (np.zeros(0), np.zeros(0)))
+                lo_step = steps[first - 1] if first > 0 else 0
+                hi_step = steps[last] if last >= first else lo_step
+                inside = (x > lo_step) & (x <= hi_step)
+                row[tag] = float(np.mean(y[inside])) if inside.any() else math.nan
+            rows.append(row)
+    return rows
+
+
+def plot_collapse_diagnostics(
+    run_dirs: Mapping[str, Path], path: Path, tags: Sequence[str] = DIAGNOSTIC_TAGS, span: tuple[int, int] = (-1500, 600)
+) -> None:
+    """One panel per tag: its logged values against episodes from each collapse's start, one line per
+    (run, collapse), with the run's 100-episode success rate in the top panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(tags) + 1, 1, figsize=(7.5, 1.7 * (len(tags) + 1)), sharex=True)
+    for label, run_dir in run_dirs.items():
+        success = phase1_success(run_dir)
+        steps = episode_timesteps(run_dir)
+        rate = rolling_success(success)
+        scalars = load_training_scalars(run_dir, tags)
+        for index, collapse in enumerate(find_collapses(success)):
+            name = f"{label}, collapse {index + 1} (episode {collapse.start})"
+            episodes = np.arange(len(rate)) + 99 - collapse.start
+            keep = (episodes >= span[0]) & (episodes <= span[1])
+            (line,) = axes[0].plot(episodes[keep], rate[keep], lw=1, label=name)
+            for ax, tag in zip(axes[1:], tags):
+                x, y = scalars.get(tag, (np.zeros(0), np.zeros(0)))
+                # the episode each dump belongs to, then relative to the collapse's start
+                relative = np.searchsorted(steps, x) - collapse.start
+                keep = (relative >= span[0]) & (relative <= span[1])
+                ax.plot(relative[keep], y[keep], lw=0.8, color=line.get_color())
+    axes[0].set_ylabel("success\n(100 ep.)")
+    axes[0].legend(fontsize=6, loc="lower left")
+    for ax, tag in zip(axes[1:], tags):
+        ax.set_ylabel(tag.split("/")[1].replace("_", "\n", 1), fontsize=7)
+        ax.axvline(0, color="k", lw=0.5, ls=":")
+    axes[0].axvline(0, color="k", lw=0.5, ls=":")
+    axes[-1].set_xlabel("episodes from the collapse's start (last 100-episode window at >= 0.75 success)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 # ----- command line --------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ def freeze_low_level(model: ReMASTER) -> list[str]:
     :return: The names of the frozen parameters.
     """
     policy = model.policy
-    core_type = getattr(policy, "rnn_type", "mtsrnn")
+    core_type = policy.rnn_type
     if core_type != "mtsrnn" or policy.core.n_levels < 2:
         raise ValueError(
             f"the low-level freeze needs an MTSRNN with two or more levels (got rnn_type={core_type!r}, "

@@ -318,6 +318,11 @@ class ReMASTER(OffPolicyAlgorithm):
             raise ValueError(f"gamma must be in [0, 1), one value or one per level ({n_levels}), got {self.gamma}")
         return gammas
 
+    @property
+    def episode_num(self) -> int:
+        """Episodes finished so far (summed over envs), over every ``learn`` call of the model."""
+        return self._episode_num
+
     # ----- schedules -------------------------------------------------------------------------------
     #: Allowed values of ``noise_schedule_unit``.
     NOISE_SCHEDULE_UNITS: ClassVar[tuple[str, ...]] = ("episode", "step")
