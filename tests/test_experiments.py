@@ -31,6 +31,7 @@ from sb3_remaster.experiments import (
 from sb3_remaster.experiments.cli import main as cli_main
 from sb3_remaster.experiments.cli import parse_override
 from sb3_remaster.experiments.protocol import PAPER_PROTOCOL, parse_seeds
+from sb3_remaster.experiments.run_dir import RunDir
 from sb3_remaster.remaster import ReMASTER
 
 #: Small networks, buffer and episodes, so that a whole protocol takes a second or two.
@@ -218,7 +219,7 @@ def test_phase_changes_reset_buffer_and_schedules_keep_weights(tmp_path):
         assert noise == pytest.approx(amplitude(episode, decay), rel=1e-5)
     assert np.all(log["neuronal_noise_low"][log["phase_episode"] == 0] == 0.2)
     assert (result.run_dir / "done.json").exists() and not (result.run_dir / "checkpoint").exists()
-    assert all((result.run_dir / f"model_phase{k}.zip").exists() for k in (1, 2, 3))
+    assert list(RunDir(result.run_dir).phase_models()) == [1, 2, 3]
     assert any((result.run_dir / "tb").iterdir())
     # A finished run is skipped
     assert run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY).status == "skipped"
@@ -289,8 +290,8 @@ def test_lf_freeze_survives_a_signal_and_resume(tmp_path):
     assert second.status == "finished"
     from sb3_remaster import ReMASTER
 
-    phase2 = dict(ReMASTER.load(first.run_dir / "model_phase2.zip").policy.named_parameters())
-    final = dict(ReMASTER.load(first.run_dir / "model_final.zip").policy.named_parameters())
+    phase2 = dict(ReMASTER.load(RunDir(first.run_dir).phase_model(2)).policy.named_parameters())
+    final = dict(ReMASTER.load(RunDir(first.run_dir).final_model).policy.named_parameters())
     for name in LOW_LEVEL_FROZEN_PARAMETERS:
         assert th.equal(phase2[name], final[name]), name
     assert not th.equal(phase2["core.top_down_weights.0"], final["core.top_down_weights.0"])
@@ -303,7 +304,7 @@ def test_control_runs_phase3_only_from_fresh_weights(tmp_path):
     log = read_episode_log(result.run_dir / "episodes.csv")
     assert set(log["sequence"]) == {"BGR"} and set(log["phase"]) == {3} and len(log["phase"]) == 3
     assert log["action_noise"][1] == pytest.approx(amplitude(1, 10), rel=1e-5)  # the phase-3 decay
-    assert sorted(p.name for p in result.run_dir.glob("model_phase*.zip")) == ["model_phase3.zip"]
+    assert list(RunDir(result.run_dir).phase_models()) == [3]
 
 
 # ----- sweeps and plots ------------------------------------------------------------------------------
@@ -343,7 +344,7 @@ def test_det_has_zero_neuronal_noise(local_sweep):
     assert np.all(full["neuronal_noise_low"] > 0) and np.all(full["neuronal_noise_high"] > 0)
     from sb3_remaster import ReMASTER
 
-    model = ReMASTER.load(out / "remaster-det" / "seed_0" / "model_final.zip")
+    model = ReMASTER.load(RunDir.of(out, "remaster-det", 0).final_model)
     assert model.policy.core.noise_std == (0.0, 0.0)
 
 
@@ -432,7 +433,7 @@ def test_run_killed_mid_phase_resumes_without_repeating(tmp_path):
     phase1_lines = [
         line for line in (run_dir / "episodes.csv").read_text().splitlines() if line.startswith("1,")
     ]
-    phase1_model = _sha(run_dir / "model_phase1.zip")
+    phase1_model = _sha(RunDir(run_dir).phase_model(1))
     assert 3 <= np.sum(before["phase"] == 2) < 30
 
     finished = subprocess.run(_cli_run(tmp_path), env=env, capture_output=True, text=True, timeout=120)
@@ -446,7 +447,7 @@ def test_run_killed_mid_phase_resumes_without_repeating(tmp_path):
     assert [
         line for line in (run_dir / "episodes.csv").read_text().splitlines() if line.startswith("1,")
     ] == phase1_lines
-    assert _sha(run_dir / "model_phase1.zip") == phase1_model
+    assert _sha(RunDir(run_dir).phase_model(1)) == phase1_model
     # The schedules and the step count continue from the checkpoint
     for phase, episode, noise in zip(log["phase"], log["phase_episode"], log["action_noise"]):
         assert noise == pytest.approx(amplitude(episode, {1: 30, 2: 10, 3: 10}[int(phase)]), rel=1e-5)
@@ -456,6 +457,15 @@ def test_run_killed_mid_phase_resumes_without_repeating(tmp_path):
 
     again = subprocess.run(_cli_run(tmp_path), env=env, capture_output=True, text=True, timeout=60)
     assert again.returncode == 0 and "skipped" in again.stdout
+    # ... and it is the same run as one never killed (wall_time aside)
+    other = tmp_path / "uninterrupted"
+    whole = subprocess.run(_cli_run(other), env=env, capture_output=True, text=True, timeout=120)
+    assert whole.returncode == 0, whole.stdout + whole.stderr
+
+    def rows(path):
+        return [line.rsplit(",", 1)[0] for line in (path / "remaster" / "seed_3" / "episodes.csv").read_text().splitlines()]
+
+    assert rows(tmp_path) == rows(other)
 
 
 def test_a_finished_first_phase_extends_into_the_full_protocol(tmp_path):
@@ -464,7 +474,7 @@ def test_a_finished_first_phase_extends_into_the_full_protocol(tmp_path):
     assert first.status == "finished"
     run_dir = first.run_dir
     phase1_lines = (run_dir / "episodes.csv").read_text().splitlines()
-    phase1_params, phase1_optimisers = snapshot(ReMASTER.load(run_dir / "model_phase1.zip"))
+    phase1_params, phase1_optimisers = snapshot(ReMASTER.load(RunDir(run_dir).phase_model(1)))
     starts = {}
 
     def on_phase(event, model, phase):
@@ -499,7 +509,7 @@ def _finished_phase1(tmp_path):
 
 @pytest.mark.parametrize("killed_before", ["config.json", "done.json removal"])
 def test_an_extension_killed_half_way_completes_on_rerun(tmp_path, monkeypatch, killed_before):
-    import sb3_remaster.experiments.runner as runner
+    import sb3_remaster.experiments.run_dir as run_dir_module
 
     run_dir = _finished_phase1(tmp_path)
 
@@ -508,14 +518,14 @@ def test_an_extension_killed_half_way_completes_on_rerun(tmp_path, monkeypatch, 
 
     with monkeypatch.context() as patch:
         if killed_before == "config.json":
-            real_write = runner.write_json_atomic
+            real_write = run_dir_module.write_json_atomic
 
             def write(path, data):
                 if path.name == "config.json":
                     raise Killed
                 real_write(path, data)
 
-            patch.setattr(runner, "write_json_atomic", write)
+            patch.setattr(run_dir_module, "write_json_atomic", write)
         else:
             real_unlink = Path.unlink
 
@@ -554,15 +564,16 @@ def test_a_sweep_extends_finished_runs_and_control_runs_cannot_be_extended(tmp_p
 
 
 def test_a_checkpoint_folder_left_by_a_kill_does_not_block_the_next(tmp_path):
-    from sb3_remaster.experiments.runner import Checkpoints
+    from sb3_remaster.experiments.checkpoint import Checkpoints, CheckpointState
 
     run_dir = _finished_phase1(tmp_path)
-    model = ReMASTER.load(run_dir / "model_phase1.zip")
+    model = ReMASTER.load(RunDir(run_dir).phase_model(1))
     root = tmp_path / "ckpts"
     (root / "ckpt-000001").mkdir(parents=True)  # renamed into place, then killed before state.json
     (root / "ckpt-000001" / "model.zip").write_text("partial")
-    state = Checkpoints(root).save(model, {"phase": 1}, with_buffer=False)
-    assert state["dir"] == "ckpt-000001" and ReMASTER.load(root / "ckpt-000001" / "model.zip") is not None
+    state = Checkpoints(root).save(model, CheckpointState(1, False, 0, 3, model.num_timesteps), with_buffer=False)
+    assert state.dir == "ckpt-000001" and ReMASTER.load(root / "ckpt-000001" / "model.zip") is not None
+    assert Checkpoints(root).latest() == state
 
 
 class _CrashIn(BaseCallback):

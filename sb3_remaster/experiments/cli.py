@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -18,24 +17,10 @@ from sb3_remaster.experiments.protocol import (
     parse_names,
     parse_seeds,
 )
+from sb3_remaster.experiments.overrides import parse_override
 from sb3_remaster.experiments.variants import VARIANTS
 
-
-def parse_override(text: str) -> tuple[str, Any]:
-    """``KEY=VALUE``; VALUE is a Python literal (``[20, 10]``, ``0.5``, ``True``, ``inf``) or else a string."""
-    key, sep, raw = text.partition("=")
-    key = key.strip()
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"--set takes KEY=VALUE, got {text!r}")
-    raw = raw.strip()
-    try:
-        value: Any = ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        try:
-            value = float(raw)  # inf, nan
-        except ValueError:
-            value = raw
-    return key, value
+__all__ = ["build_parser", "main", "parse_override"]
 
 
 def _protocol_arguments(parser: argparse.ArgumentParser) -> None:
@@ -75,7 +60,8 @@ def _protocol_arguments(parser: argparse.ArgumentParser) -> None:
         "--checkpoint-minutes",
         type=float,
         default=5.0,
-        help="checkpoint at the first episode end this many minutes after the last (default 5; 0: every episode)",
+        help="checkpoint at the first rollout boundary after an episode end this many minutes after the last "
+        "(default 5; 0: after every episode)",
     )
 
 
