@@ -29,16 +29,17 @@ from typing import Any
 import numpy as np
 
 from sb3_remaster.experiments.protocol import PAPER_PROTOCOL, Protocol
-from sb3_remaster.experiments.runner import (
+from sb3_remaster.experiments.run_dir import (
     CONFIG_FILE,
     CSV_FILE,
     DONE_FILE,
-    LOG_INTERVAL_EPISODES,
     PROGRESS_FILE,
     TB_DIR,
+    RunDir,
     read_episode_log,
     read_json,
 )
+from sb3_remaster.experiments.runner import LOG_INTERVAL_EPISODES
 from sb3_remaster.experiments.variants import VARIANTS
 
 #: Episodes at the end of a phase over which its final success rate is taken (the paper's).
@@ -502,7 +503,7 @@ def consistency_rows(runs: Sequence[RunData], episodes: int, seed: int) -> list[
         if run.variant not in TABLE1_VARIANTS:
             continue
         for phase in sorted(run.success):
-            model_path = run.run_dir / f"model_phase{phase}.zip"
+            model_path = RunDir(run.run_dir).phase_model(phase)
             if not run.complete(phase) or not model_path.exists():
                 continue
             sequence = run.protocol.phase(phase).sequence
@@ -538,7 +539,7 @@ def clamp_agent(runs: Sequence[RunData]) -> tuple[RunData, int] | None:
         candidates = [
             run
             for run in runs
-            if run.variant == "remaster" and run.complete(phase) and (run.run_dir / f"model_phase{phase}.zip").exists()
+            if run.variant == "remaster" and run.complete(phase) and RunDir(run.run_dir).phase_model(phase).exists()
         ]
         if candidates:
             return min(candidates, key=lambda run: run.seed), phase
@@ -562,7 +563,7 @@ def run_clamps(run: RunData, phase: int, out: Path, record_episodes_n: int, scen
     from sb3_remaster.analysis.commands import clamp
 
     th.set_num_threads(1)  # as the analysis' command line
-    model = run.run_dir / f"model_phase{phase}.zip"
+    model = RunDir(run.run_dir).phase_model(phase)
     sequence = run.protocol.phase(phase).sequence
     written = {}
     for level in ("high", "low"):

@@ -1,0 +1,51 @@
+# ReMASTER hyperparameters for the RL Baselines3 Zoo (rl_zoo3), read by
+#   python -m sb3_remaster.zoo train --algo remaster --env ENV_ID
+# (or pass this file to the zoo with --conf-file). Keys are ReMASTER's constructor arguments plus
+# the zoo's own (n_timesteps, n_envs, normalize, env_wrapper, policy_kwargs as a string, ...).
+#
+# NOT TUNED: these are starting points. Everything not given is the paper's setting (critic/actor
+# learning rates 3e-4/1e-4, 16 windows of 25 steps, an update every 2 steps, K = 0.16, rho_max 16,
+# OU noise 0.75 above a 0.1 floor, neuronal noise std 0.2, MTSRNN levels (100, 50) with tau (2, 8)).
+# The paper's noise schedules decay per episode at 1/3000, right for its 12,000-episode runs and
+# too slow for a 100k-step gym task; here they decay per env step (noise_schedule_unit: step) with
+# an e-folding time of about a quarter of n_timesteps (action_noise_decay = 1 / e-folding steps).
+# Tune with: python -m sb3_remaster.zoo train --algo remaster --env ENV_ID -optimize ...
+# The LSTM core: -params policy_kwargs:"dict(rnn_type='lstm')".
+
+# Any env without an entry below
+default:
+  n_timesteps: !!float 1e6
+  policy: 'MtsrnnPolicy'
+  noise_schedule_unit: step
+  action_noise_decay: !!float 4e-6
+  neuronal_noise_decay: !!float 4e-6
+
+# 200 steps per episode, angular velocity masked (rl_zoo3's NoVel wrapper)
+PendulumNoVel-v1:
+  normalize: true
+  n_timesteps: !!float 1e5
+  policy: 'MtsrnnPolicy'
+  buffer_size: 100000
+  noise_schedule_unit: step
+  action_noise_decay: !!float 4e-5
+  neuronal_noise_decay: !!float 4e-5
+
+# 999 steps per episode, sparse reward at the goal, velocity masked
+MountainCarContinuousNoVel-v0:
+  normalize: true
+  n_timesteps: !!float 3e5
+  policy: 'MtsrnnPolicy'
+  buffer_size: 300000
+  noise_schedule_unit: step
+  action_noise_decay: !!float 1.3e-5
+  neuronal_noise_decay: !!float 1.3e-5
+
+# Box2D (pip install "gymnasium[box2d]"), up to 1000 steps per episode, velocities masked
+LunarLanderContinuousNoVel-v3:
+  normalize: true
+  n_timesteps: !!float 1e6
+  policy: 'MtsrnnPolicy'
+  buffer_size: 500000
+  noise_schedule_unit: step
+  action_noise_decay: !!float 4e-6
+  neuronal_noise_decay: !!float 4e-6

@@ -1,0 +1,271 @@
+"""ReMASTER in rl_zoo3 (sb3_remaster.zoo) and the noise schedules in env steps or of the progress (issue 15)."""
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_remaster import ReMASTER
+
+# Small and fast; no updates unless a test asks for them
+SMALL = dict(learning_starts=10_000, buffer_size=2000, sequence_length=8, batch_size=4)
+TINY_CORE = dict(level_sizes=(8, 4))
+REPO = Path(__file__).resolve().parents[1]
+
+
+def small_model(env="Pendulum-v1", **kwargs):
+    params = {**SMALL, **kwargs}
+    return ReMASTER("MtsrnnPolicy", env, policy_kwargs=TINY_CORE, seed=0, **params)
+
+
+class RecordNoise(BaseCallback):
+    """Per step: the env steps before its action, and the amplitude and multiplier it was drawn with."""
+
+    def __init__(self):
+        super().__init__()
+        self.rows = []
+
+    def _on_step(self) -> bool:
+        model = self.model
+        self.rows.append(
+            (model.num_timesteps - model.n_envs, model.policy.action_std, model.policy.core.noise_multiplier)
+        )
+        return True
+
+
+# ----- schedules --------------------------------------------------------------------------------
+def test_default_schedule_is_per_episode_as_the_paper():
+    model = small_model()
+    assert model.noise_schedule_unit == "episode"
+    model._episode_num, model.num_timesteps = 600, 123_456
+    assert model.schedule_count == model.schedule_episode == 600
+    assert model.action_noise_amplitude == 0.75 * math.exp(-(1.0 / 3000) * 600) + 0.1
+    assert model.neuronal_noise_multiplier == math.exp(-(1.0 / 3000) * 600)
+    model.num_timesteps = 999_999  # steps do not count
+    assert model.action_noise_amplitude == 0.75 * math.exp(-(1.0 / 3000) * 600) + 0.1
+    # In a run: constant within an episode, one decay step per finished episode
+    model = small_model(action_noise_decay=0.1, neuronal_noise_decay=0.2)
+    recorder = RecordNoise()
+    model.learn(total_timesteps=400, callback=recorder)  # two Pendulum episodes of 200 steps
+    for step, amplitude, multiplier in recorder.rows:
+        episode = step // 200
+        assert amplitude == 0.75 * math.exp(-0.1 * episode) + 0.1
+        assert multiplier == math.exp(-0.2 * episode)
+
+
+def test_step_unit_gives_the_amplitude_after_n_steps():
+    decay, n = 0.01, 150
+    model = small_model(noise_schedule_unit="step", action_noise_decay=decay, neuronal_noise_decay=2 * decay)
+    recorder = RecordNoise()
+    model.learn(total_timesteps=n, callback=recorder)
+    assert model.schedule_step == n
+    assert [row[0] for row in recorder.rows] == list(range(n))
+    for step, amplitude, multiplier in recorder.rows:  # the noise each action was drawn with
+        assert amplitude == pytest.approx(0.75 * math.exp(-decay * step) + 0.1, rel=1e-12)
+        assert multiplier == pytest.approx(math.exp(-2 * decay * step), rel=1e-12)
+    assert model.action_noise_amplitude == pytest.approx(0.75 * math.exp(-decay * n) + 0.1, rel=1e-12)
+    # restart_schedules counts again from its step
+    model.restart_schedules()
+    assert model.schedule_step == 0 and model.action_noise_amplitude == pytest.approx(0.85)
+    model.learn(total_timesteps=20, reset_num_timesteps=False)
+    assert model.schedule_step == 20
+    assert model.action_noise_amplitude == pytest.approx(0.75 * math.exp(-decay * 20) + 0.1, rel=1e-12)
+
+
+def test_step_unit_counts_steps_of_all_envs():
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = small_model(env=env, noise_schedule_unit="step", action_noise_decay=0.01)
+    model.learn(total_timesteps=100)
+    assert model.num_timesteps == model.schedule_step == 100
+    assert model.action_noise_amplitude == pytest.approx(0.75 * math.exp(-1.0) + 0.1, rel=1e-12)
+
+
+def test_schedules_of_the_remaining_progress():
+    total = 120
+    model = small_model(action_noise_decay=lambda p: p, neuronal_noise_decay=lambda p: p**2)
+    assert model.action_noise_amplitude == pytest.approx(0.85) and model.neuronal_noise_multiplier == 1.0
+
+    class Recorder(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.rows = []
+
+        def _on_step(self) -> bool:
+            # The action of step k was drawn at progress_remaining 1 - k / total
+            step = self.model.num_timesteps - 1
+            self.rows.append(
+                (1.0 - step / total, self.model.policy.action_std, self.model.policy.core.noise_multiplier)
+            )
+            return True
+
+    recorder = Recorder()
+    model.learn(total_timesteps=total, callback=recorder)
+    assert len(recorder.rows) == total
+    for progress, amplitude, multiplier in recorder.rows:
+        assert amplitude == pytest.approx(0.75 * progress + 0.1, rel=1e-9)
+        assert multiplier == pytest.approx(progress**2, rel=1e-9)
+    assert model.action_noise_amplitude == pytest.approx(0.1)  # progress 0 at the end: the floor
+    # The unit does not matter to a schedule of the progress; a mix of both kinds works
+    mixed = small_model(
+        noise_schedule_unit="step", action_noise_decay=lambda p: 0.5, neuronal_noise_decay=0.01
+    )
+    mixed.learn(total_timesteps=50)
+    assert mixed.action_noise_amplitude == pytest.approx(0.75 * 0.5 + 0.1)
+    assert mixed.neuronal_noise_multiplier == pytest.approx(math.exp(-0.5))
+
+
+def test_schedule_arguments_survive_save_and_load(tmp_path):
+    model = small_model(
+        noise_schedule_unit="step", action_noise_decay=0.01, neuronal_noise_decay=lambda p: p / 2
+    )
+    model.learn(total_timesteps=60)
+    model.save(tmp_path / "model.zip")
+    loaded = ReMASTER.load(tmp_path / "model.zip")
+    assert loaded.noise_schedule_unit == "step"
+    assert loaded.action_noise_amplitude == model.action_noise_amplitude
+    assert loaded.neuronal_noise_multiplier == model.neuronal_noise_multiplier
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (
+            dict(noise_schedule_unit="steps"),
+            r"noise_schedule_unit must be one of \('episode', 'step'\), got 'steps'",
+        ),
+        (dict(noise_schedule_unit=None), "noise_schedule_unit must be one of"),
+        (dict(action_noise_decay=-0.1), "action_noise_decay must be a number >= 0 .* or a callable"),
+        (dict(neuronal_noise_decay="lin_0.5"), "neuronal_noise_decay must be a number >= 0 .* or a callable"),
+        (dict(action_noise_decay=float("nan")), "action_noise_decay must be a number >= 0"),
+        (
+            dict(action_noise_decay=lambda p: -1.0),
+            "action_noise_decay, a schedule of progress_remaining, must",
+        ),
+        (
+            dict(neuronal_noise_decay=lambda p: math.inf),
+            "neuronal_noise_decay, a schedule of progress_remaining",
+        ),
+        (dict(action_noise_scale=True), "action_noise_scale must be a number >= 0"),
+        (dict(action_noise_floor=-1.0), "action_noise_floor must be a number >= 0"),
+    ],
+)
+def test_bad_schedule_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        small_model(**kwargs)
+
+
+def test_bad_schedule_values_later():
+    model = small_model(action_noise_decay=lambda p: 1.0 if p > 0.5 else float("nan"))
+    with pytest.raises(ValueError, match=r"action_noise_decay, a schedule .* got nan at progress_remaining"):
+        model.learn(total_timesteps=100)
+    model = small_model()
+    with pytest.raises(ValueError, match="noise_schedule_unit must be one of"):
+        model.restart_schedules(noise_schedule_unit="episodes")
+
+
+def test_vec_normalize_and_several_envs_on_a_zoo_env():
+    pytest.importorskip("rl_zoo3")
+    import rl_zoo3.import_envs  # noqa: F401  (registers the NoVel envs)
+
+    env = VecNormalize(make_vec_env("PendulumNoVel-v1", n_envs=3, seed=0))
+    model = small_model(env=env, learning_starts=60, noise_schedule_unit="step", action_noise_decay=1e-3)
+    model.learn(total_timesteps=240)
+    assert model.num_timesteps == 240 and model._n_updates > 0
+    assert model.replay_buffer.pos == 80
+    # The buffer keeps the original observations: the masked angular velocity stays exactly 0
+    stored = model.replay_buffer.observations[:80]
+    assert np.all(stored[..., 2] == 0.0) and np.abs(stored[..., :2]).max() <= 1.0
+    actions, state = model.predict(
+        env.reset(), state=None, episode_start=np.ones(3, dtype=bool), deterministic=True
+    )
+    assert actions.shape == (3, 1) and state[0].shape[0] == 3
+
+
+# ----- rl_zoo3 ------------------------------------------------------------------------------------
+def test_register_remaster_is_idempotent():
+    pytest.importorskip("rl_zoo3")
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+    from rl_zoo3.utils import ALGOS
+
+    from sb3_remaster.zoo import convert_remaster_params, register_remaster, sample_remaster_params
+
+    register_remaster()
+    sizes = (len(ALGOS), len(HYPERPARAMS_SAMPLER), len(HYPERPARAMS_CONVERTER))
+    register_remaster()
+    assert (len(ALGOS), len(HYPERPARAMS_SAMPLER), len(HYPERPARAMS_CONVERTER)) == sizes
+    assert ALGOS["remaster"] is ReMASTER
+    assert HYPERPARAMS_SAMPLER["remaster"] is sample_remaster_params
+    assert HYPERPARAMS_CONVERTER["remaster"] is convert_remaster_params
+    # The modules of the zoo's scripts see the same dicts
+    import rl_zoo3.enjoy
+    import rl_zoo3.exp_manager
+
+    assert rl_zoo3.exp_manager.ALGOS["remaster"] is ReMASTER and rl_zoo3.enjoy.ALGOS is ALGOS
+    assert rl_zoo3.exp_manager.HYPERPARAMS_SAMPLER["remaster"] is sample_remaster_params
+
+
+def test_sampler_gives_valid_remaster_arguments():
+    optuna = pytest.importorskip("optuna")
+    from sb3_remaster.zoo import convert_remaster_params, sample_remaster_params
+
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    for _ in range(3):
+        trial = study.ask()
+        params = sample_remaster_params(trial, n_actions=1, n_envs=1, additional_args={})
+        assert params["noise_schedule_unit"] == "step"
+        assert (
+            params["action_noise_decay"]
+            == params["neuronal_noise_decay"]
+            == 1.0 / trial.params["noise_efold_steps"]
+        )
+        assert convert_remaster_params(trial.params) == params  # what --trial-id loads
+        model = ReMASTER("MtsrnnPolicy", "Pendulum-v1", policy_kwargs=TINY_CORE, buffer_size=100, **params)
+        assert model.batch_size == params["batch_size"]
+
+
+def test_zoo_train_and_enjoy(tmp_path):
+    pytest.importorskip("rl_zoo3")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    zoo = [sys.executable, "-m", "sb3_remaster.zoo"]
+    train = [
+        *zoo, "train", "--algo", "remaster", "--env", "PendulumNoVel-v1", "-n", "300", "-f", str(tmp_path),
+        "--seed", "1", "--eval-freq", "200", "--eval-episodes", "1", "--num-threads", "1",
+        "-params", "learning_starts:100", "n_envs:2", "buffer_size:1000",
+    ]  # fmt: skip
+    result = subprocess.run(
+        train, check=False, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert f"Loading hyperparameters from: {REPO / 'hyperparams' / 'remaster.yml'}" in result.stdout
+    run = tmp_path / "remaster" / "PendulumNoVel-v1_1"
+    assert (run / "PendulumNoVel-v1.zip").is_file()  # the zoo's model file
+    assert (run / "PendulumNoVel-v1" / "vecnormalize.pkl").is_file() and (run / "best_model.zip").is_file()
+    evaluations = np.load(run / "evaluations.npz")
+    assert list(evaluations["timesteps"]) == [200]
+    model = ReMASTER.load(run / "PendulumNoVel-v1.zip")
+    assert model.num_timesteps == 300 and model._n_updates > 0 and model.noise_schedule_unit == "step"
+    enjoy = [
+        *zoo,
+        "enjoy",
+        "--algo",
+        "remaster",
+        "--env",
+        "PendulumNoVel-v1",
+        "-f",
+        str(tmp_path),
+        "-n",
+        "210",
+        "--no-render",
+    ]
+    result = subprocess.run(
+        enjoy, check=False, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "Episode Length 200" in result.stdout
