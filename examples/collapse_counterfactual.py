@@ -2,13 +2,14 @@
 What makes a ReMASTER agent collapse? A deterministic rerun of one run of the protocol, forked into
 counterfactual branches just before a collapse.
 
-Training is deterministic on the CPU (one torch thread): rerunning a run's command reproduces its
-``episodes.csv`` row for row. This script reruns one with per-update diagnostics and, at
-``--fork-at`` env steps, forks the process. Every child shares every random stream with the parent
-(the env, the action noise, the neuronal noise, the replay sampling), so the branches differ only in
-the one change each makes:
+Training is deterministic on the CPU (one torch thread), and a run stopped and resumed is the same
+run. This script reruns a run with per-update diagnostics (``CounterfactualReMASTER``, a ReMASTER
+subclass that records every update through the ``_on_gradient_step`` hook), stops it at
+``--fork-at`` env steps with a checkpoint, and resumes a copy of that checkpoint once per branch.
+Every branch therefore shares every random stream with the parent (the env, the action noise, the
+neuronal noise, the replay sampling) and differs only in the one change it makes:
 
-- ``replica``: no change (checks that the branches stay identical);
+- ``replica``: no change (checks that the branches stay identical to the parent);
 - ``skip``: the updates made between ``--skip LO HI`` env steps run as usual (same random draws)
   but their change to the weights and optimiser state is undone;
 - ``NAME:KEY=VALUE[;KEY=VALUE]``: ReMASTER arguments read at every update (``LIVE_SETTINGS``) set
@@ -16,22 +17,21 @@ the one change each makes:
   ``clip1:max_grad_norm=1``; or ``NAME:skip=LO-HI``, the updates of another window undone (a
   control for ``skip``).
 
-``--branches`` lists them (default ``replica,skip,rho1:rho_max=1``).
-
-The parent goes on unchanged to ``--episodes``. Output under ``--out``:
+``--branches`` lists them (default ``replica,skip,rho1:rho_max=1``). The parent then resumes and
+goes on unchanged to ``--episodes``. Output under ``--out``:
 
 - ``run/``: the rerun's run folder (as ``python -m sb3_remaster.experiments run`` writes it);
+- ``<branch>/run/``: each branch's run folder, resumed from the fork and stopped after
+  ``--child-episodes`` episodes (it keeps the fork's checkpoint);
 - ``<branch>/diag_*.npy`` (``main`` for the parent): one row per update with the columns of
-  ``COLUMNS``; ``<branch>/episodes.csv``: phase episode, env steps, length, return, success of each
-  child's episodes (the parent's are in ``run/``).
+  ``COLUMNS``.
 
 Example (ReMASTER seed 4 collapsed at episode 3,786, 349,554 env steps)::
 
     python examples/collapse_counterfactual.py --seed 4 --episodes 3950 --fork-at 349300 \\
         --skip 349530 349542 --child-episodes 150 --out results/collapse/remaster_seed4
 
-The instrumentation wraps methods of the installed package for this process only; it reads tensors
-and never draws random numbers, so the rerun stays identical to the original run.
+The diagnostics read tensors and never draw random numbers, so the rerun equals the original run.
 """
 
 from __future__ import annotations
@@ -39,22 +39,23 @@ from __future__ import annotations
 import argparse
 import copy
 import os
-import signal
+import shutil
 import sys
-import traceback
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.callbacks import BaseCallback
 
-import sb3_remaster.experiments.runner as runner
-from sb3_remaster.common.optim import RMSpropTF
-from sb3_remaster.experiments.cli import main as experiments_main
-from sb3_remaster.remaster.policies import ReMASTERPolicy
-from sb3_remaster.remaster.remaster import ReMASTER
+from sb3_remaster import ReMASTER
+from sb3_remaster.common.type_aliases import ReplayOutputs, SequenceReplayBufferSamples, TrainingTargets, UpdateStats
+from sb3_remaster.experiments.overrides import parse_override
+from sb3_remaster.experiments.protocol import Phase, make_protocol
+from sb3_remaster.experiments.run_dir import RunDir, read_episode_log
+from sb3_remaster.experiments.runner import run_experiment
 
 COLUMNS = (
     "timesteps",  # env steps at the update
@@ -65,7 +66,7 @@ COLUMNS = (
     "actor_target_offset_max",  # max |mean target - mean| = rho * delta_1 * |a - mu| / (2 sigma^2)
     "weighted_td_max_level_1",  # max |rho * delta_l|, the critic's target offset
     "weighted_td_max_level_2",
-    "critic_grad_norm",
+    "critic_grad_norm",  # the gradient the critic optimiser stepped with (after any max_grad_norm clip)
     "critic_step_norm",  # norm of the critic optimiser's change to the weights
     "actor_grad_norm",
     "actor_step_norm",
@@ -76,6 +77,8 @@ COLUMNS = (
 DEFAULT_BRANCHES = "replica,skip,rho1:rho_max=1"
 #: ReMASTER arguments that are read at every update, so that setting them at the fork takes effect
 LIVE_SETTINGS = ("rho_max", "max_grad_norm", "critic_loss_scale", "actor_loss_scale", "behaviour_std_eps")
+#: Rows of diagnostics kept in memory before they are written
+FLUSH_EVERY = 5000
 
 
 def parse_branches(text: str) -> dict[str, dict[str, Any]]:
@@ -88,7 +91,7 @@ def parse_branches(text: str) -> dict[str, dict[str, Any]]:
             raise argparse.ArgumentTypeError(f"branch names must be distinct identifiers other than main and run, got {name!r}")
         if not settings and name not in ("replica", "skip"):
             raise argparse.ArgumentTypeError(f"branch {name!r} needs settings (NAME:KEY=VALUE) or must be replica or skip")
-        changes = {}
+        changes: dict[str, Any] = {}
         for setting in filter(None, settings.split(";")):
             key, _, value = setting.partition("=")
             try:
@@ -108,145 +111,92 @@ def parse_branches(text: str) -> dict[str, dict[str, Any]]:
     return branches
 
 
-class Diagnostics:
-    """Per-update records of one process (the parent or a branch), saved in chunks."""
+class CounterfactualReMASTER(ReMASTER):
+    """
+    ReMASTER that records every update (``COLUMNS``) into ``diagnostics_dir`` and undoes the updates
+    made inside ``skip_window`` (env steps, inclusive). Both are set after construction or loading
+    (``configure_branch``), so they are not part of the run's identity.
+    """
 
-    def __init__(self, out: Path, branch: str) -> None:
-        self.records: list[list[float]] = []
-        self.optimizer_steps: list[tuple[float, float]] = []
-        self.children: dict[int, str] = {}  # pid -> branch, in the parent after the fork
-        self.switch(out, branch)
-
-    def switch(self, out: Path, branch: str) -> None:
-        self.branch, self.dir = branch, out / branch
-        self.dir.mkdir(parents=True, exist_ok=True)
-        self.records.clear()
-
-    def flush(self) -> None:
-        if self.records:
-            index = len(list(self.dir.glob("diag_*.npy")))
-            np.save(self.dir / f"diag_{index:04d}.npy", np.array(self.records))
-            self.records.clear()
-
-
-def instrument(out: Path, fork_at: int, child_episodes: int, branches: dict[str, dict[str, Any]]) -> Diagnostics:
-    diag = Diagnostics(out, "main")
-    forked = [False]
-    windows: list[tuple[int, int] | None] = [None]  # the window whose updates this process undoes
-    child_episode_count = [0]
-    heads, replay_passes, gradient_step, optimizer_step = (
-        ReMASTERPolicy._heads,
-        ReMASTER._replay_passes,
-        ReMASTER._gradient_step,
-        RMSpropTF.step,
+    diagnostics_dir: Path | None = None
+    skip_window: tuple[int, int] | None = None
+    #: What a branch sets up in this process only, never saved with the model
+    _BRANCH_ATTRIBUTES = (
+        "diagnostics_dir", "skip_window", "_records", "_optimizer_steps", "_before_step", "_step_grad_norm",
+        "_hooks_registered", "_last_replay", "_undo",
     )
 
-    def heads_keeping_outputs(self, level_outputs):
-        values, means = heads(self, level_outputs)
-        self._last_heads = (values, means)
-        return values, means
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), *self._BRANCH_ATTRIBUTES]
 
-    def replay_passes_keeping_outputs(self, data, noise, with_training_pass):
-        targets, outputs = replay_passes(self, data, noise, with_training_pass)
-        n_seq = data.mask.shape[1]
-        values, means = self.policy._last_heads  # pass A (and B) of these targets
-        self._last_targets = (targets, values[:, :-1, :n_seq], means[:-1, :n_seq])
-        return targets, outputs
-
-    def optimizer_step_measured(self, closure=None):
-        params = [p for group in self.param_groups for p in group["params"]]
-        grad_norm = float(th.sqrt(sum((p.grad**2).sum() for p in params if p.grad is not None)))
-        before = [p.detach().clone() for p in params]
-        result = optimizer_step(self, closure)
-        step_norm = float(th.sqrt(sum(((p.detach() - b) ** 2).sum() for p, b in zip(params, before))))
-        diag.optimizer_steps.append((grad_norm, step_norm))
-        return result
-
-    def fail(message: str) -> None:
-        """End a branch that cannot go on, without touching the parent's files."""
-        (diag.dir / "error.txt").write_text(message)
-        diag.flush()
-        os._exit(1)
-
-    def child_log_episode(self, row):
-        with open(diag.dir / "episodes.csv", "a") as file:
-            file.write(f"{row['phase_episode']},{row['timesteps']},{row['steps']},{row['return']},{row['success']}\n")
-        child_episode_count[0] += 1
-        if child_episode_count[0] >= child_episodes:
-            diag.flush()
-            os._exit(0)
-
-    def fork_branches(model: ReMASTER) -> None:
-        diag.flush()
-        for branch, changes in branches.items():
-            pid = os.fork()
-            if pid:
-                diag.children[pid] = branch
+    def configure_branch(self, diagnostics_dir: Path, changes: dict[str, Any] | None = None) -> None:
+        """Where this process writes its diagnostics, and the branch's changes (``parse_branches``)."""
+        self.diagnostics_dir = Path(diagnostics_dir)
+        self.diagnostics_dir.mkdir(parents=True, exist_ok=True)
+        self._records: list[list[float]] = []
+        self._optimizer_steps: list[tuple[float, float]] = []
+        self._before_step: list[th.Tensor] = []
+        for key, value in (changes or {}).items():
+            if key == "skip":
+                self.skip_window = value
             else:
-                diag.switch(out, branch)
-                # A branch writes only its own folder: no run files, checkpoints or TensorBoard, and
-                # it leaves by os._exit (never through the runner's cleanup, which the parent owns)
-                signal.signal(signal.SIGINT, signal.SIG_DFL)
-                signal.signal(signal.SIGTERM, signal.SIG_DFL)
-                runner.ERROR_FILE = str((diag.dir / "error.txt").resolve())
-                runner.PROGRESS_FILE = str((diag.dir / "progress.json").resolve())
-                for method in ("checkpoint", "_save_model", "_finish"):
-                    setattr(runner._Run, method, lambda *args, **kwargs: fail(
-                        f"the phase ended before --child-episodes ({child_episodes}) episodes of the branch"))
-                runner.EpisodeLog.append = child_log_episode
-                runner.EpisodeLog.sync = lambda self: None
-                runner._Run.checkpoint_due = lambda self: False
-                runner._Run.write_progress = lambda self, *args, **kwargs: None
-                Logger.dump = lambda self, step=0: None
-                for key, value in changes.items():
-                    if key == "skip":
-                        windows[0] = value
-                    else:
-                        setattr(model, key, value)
-                model._check_arguments()
-                return
+                setattr(self, key, value)
+        self._check_arguments()
+        if not getattr(self, "_hooks_registered", False):
+            for optimizer in (self.policy.critic_optimizer, self.policy.actor_optimizer):
+                optimizer.register_step_pre_hook(self._measure_before_step)
+                optimizer.register_step_post_hook(self._measure_after_step)
+            self._hooks_registered = True
 
-    def gradient_step_guarded(self, data):
-        if diag.branch == "main":
-            return gradient_step_measured(self, data)
-        try:
-            return gradient_step_measured(self, data)
-        except BaseException:
-            fail(traceback.format_exc())
+    def _measure_before_step(self, optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+        params = [p for group in optimizer.param_groups for p in group["params"]]
+        self._before_step = [p.detach().clone() for p in params]
+        grads = [p.grad for p in params if p.grad is not None]
+        self._step_grad_norm = float(th.nn.utils.get_total_norm(grads)) if grads else 0.0
 
-    def gradient_step_measured(self, data):
-        if not forked[0] and self.num_timesteps >= fork_at:
-            forked[0] = True
-            fork_branches(self)
-        diag.optimizer_steps.clear()
-        window = windows[0]
-        undo = window is not None and window[0] <= self.num_timesteps <= window[1]
-        if undo:
-            params = self.policy.trainable_parameters()
-            saved = (
-                [p.detach().clone() for p in params],
-                copy.deepcopy(self.policy.critic_optimizer.state_dict()),
-                copy.deepcopy(self.policy.actor_optimizer.state_dict()),
-            )
-        stats = gradient_step(self, data)
-        if undo:
-            with th.no_grad():
-                for param, value in zip(params, saved[0]):
-                    param.copy_(value)
-            self.policy.critic_optimizer.load_state_dict(saved[1])
-            self.policy.actor_optimizer.load_state_dict(saved[2])
-        targets, values, means = self._last_targets
+    def _measure_after_step(self, optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+        params = [p for group in optimizer.param_groups for p in group["params"]]
+        step = th.nn.utils.get_total_norm([p.detach() - before for p, before in zip(params, self._before_step)])
+        self._optimizer_steps.append((self._step_grad_norm, float(step)))
+
+    def targets_from_replay(self, data: SequenceReplayBufferSamples, replay: ReplayOutputs) -> TrainingTargets:
+        self._last_replay = replay  # pass A's values and means, for the target offsets
+        return super().targets_from_replay(data, replay)
+
+    def gradient_step(self, data: SequenceReplayBufferSamples) -> UpdateStats:
+        self._optimizer_steps = []
+        window = self.skip_window
+        self._undo = window is not None and window[0] <= self.num_timesteps <= window[1]
+        if not self._undo:
+            return super().gradient_step(data)
+        saved = (
+            copy.deepcopy(self.policy.state_dict()),
+            copy.deepcopy(self.policy.critic_optimizer.state_dict()),
+            copy.deepcopy(self.policy.actor_optimizer.state_dict()),
+            None if self.target_policy is None else copy.deepcopy(self.target_policy.state_dict()),
+        )
+        stats = super().gradient_step(data)
+        self.policy.load_state_dict(saved[0])
+        self.policy.critic_optimizer.load_state_dict(saved[1])
+        self.policy.actor_optimizer.load_state_dict(saved[2])
+        if self.target_policy is not None:
+            self.target_policy.load_state_dict(saved[3])
+        return stats
+
+    def _on_gradient_step(self, data: SequenceReplayBufferSamples, targets: TrainingTargets, stats: UpdateStats) -> None:
+        if self.diagnostics_dir is None:
+            return
         live = data.mask.bool()
-        weighted_td = (targets.values - values)[:, live]
-        offsets = (targets.means - means)[live]
-        (critic_grad, critic_step), (actor_grad, actor_step) = diag.optimizer_steps
-        critic_loss, actor_loss, rho_mean = stats.tolist()[:3]
-        diag.records.append(
+        replay = self._last_replay
+        weighted_td = (targets.values - replay.values)[:, live]
+        offsets = (targets.means - replay.means)[live]
+        (critic_grad, critic_step), (actor_grad, actor_step) = self._optimizer_steps
+        self._records.append(
             [
                 self.num_timesteps,
-                critic_loss,
-                actor_loss,
-                rho_mean,
+                stats.critic_loss.item(),
+                stats.actor_loss.item(),
+                stats.rho_mean.item(),
                 float(targets.rho[live].max()),
                 float(offsets.abs().max()),
                 float(weighted_td[0].abs().max()),
@@ -255,20 +205,32 @@ def instrument(out: Path, fork_at: int, child_episodes: int, branches: dict[str,
                 critic_step,
                 actor_grad,
                 actor_step,
-                float((means[live].abs() > 0.999).float().mean()),
+                float((replay.means[live].abs() > 0.999).float().mean()),
                 float(data.rewards[live].max()),
-                float(undo),
+                float(self._undo),
             ]
         )
-        if len(diag.records) >= 5000:
-            diag.flush()
-        return stats
+        if len(self._records) >= FLUSH_EVERY:
+            self.flush_diagnostics()
 
-    ReMASTERPolicy._heads = heads_keeping_outputs
-    ReMASTER._replay_passes = replay_passes_keeping_outputs
-    ReMASTER._gradient_step = gradient_step_guarded
-    RMSpropTF.step = optimizer_step_measured
-    return diag
+    def flush_diagnostics(self) -> None:
+        """Write the records kept in memory as the next ``diag_NNNN.npy``."""
+        if self.diagnostics_dir is not None and self._records:
+            index = len(list(self.diagnostics_dir.glob("diag_*.npy")))
+            np.save(self.diagnostics_dir / f"diag_{index:04d}.npy", np.array(self._records))
+            self._records.clear()
+
+
+class StopAfterEpisodes(BaseCallback):
+    """Ends ``learn`` once ``n`` more episodes have finished (a branch's length)."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n, self.seen = n, 0
+
+    def _on_step(self) -> bool:
+        self.seen += int(np.sum(self.locals["dones"]))
+        return self.seen < self.n
 
 
 def load_diagnostics(branch_dir: Path) -> np.ndarray:
@@ -277,19 +239,70 @@ def load_diagnostics(branch_dir: Path) -> np.ndarray:
     return np.concatenate([np.load(f) for f in files]) if files else np.zeros((0, len(COLUMNS)))
 
 
+def _run_dir(root: Path, variant: str, seed: int) -> RunDir:
+    return RunDir.of(root, variant, seed)
+
+
+def _copy_run(source: RunDir, target: RunDir) -> None:
+    """A branch's copy of the parent's run folder at the fork: small files copied, the checkpoint's
+    large files hard-linked (checkpoints are replaced, never written in place)."""
+    target.root.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(source.root, target.root, ignore=shutil.ignore_patterns(".lock", source.checkpoints.root.name, "tb"))
+    shutil.copytree(source.checkpoints.root, target.checkpoints.root, copy_function=os.link)
+
+
+def run_branch(spec: dict[str, Any]) -> str:
+    """Resume one branch from its copy of the fork's checkpoint; returns its name."""
+    name, changes, out = spec["name"], spec["changes"], Path(spec["out"])
+    models: list[CounterfactualReMASTER] = []
+
+    def configure(event: str, model: ReMASTER, phase: Phase) -> None:
+        if event == "phase_start":
+            assert isinstance(model, CounterfactualReMASTER)
+            model.configure_branch(out / name, changes)
+            models.append(model)
+
+    result = run_experiment(
+        spec["variant"],
+        spec["seed"],
+        out / name / "run",
+        protocol=spec["protocol"],
+        overrides=spec["overrides"],
+        torch_threads=1,
+        model_class=CounterfactualReMASTER,
+        phase_callback=configure,
+        callbacks=lambda model, phase: [StopAfterEpisodes(spec["child_episodes"])],
+    )
+    for model in models:
+        model.flush_diagnostics()
+    if result.status == "finished":
+        raise RuntimeError(f"branch {name}: the phase ended before --child-episodes ({spec['child_episodes']}) episodes")
+    return name
+
+
+def branch_outcomes(out: Path, fork_at: int, branches: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Success and length of every episode after the fork, for the parent and each branch (also from
+    an ``--out`` written by the earlier, forking version of this script)."""
+    parent = read_episode_log(next((out / "run").rglob("episodes.csv")))
+    after = parent["timesteps"] > fork_at
+    outcomes = {"main (no change)": (parent["success"][after], parent["steps"][after])}
+    for branch in branches:
+        runs = list((out / branch / "run").rglob("episodes.csv"))
+        if runs:
+            log = read_episode_log(runs[0])
+            keep = log["timesteps"] > fork_at
+            outcomes[branch] = (log["success"][keep], log["steps"][keep])
+        elif (out / branch / "episodes.csv").exists():  # earlier version: phase episode, steps, length, return, success
+            rows = np.loadtxt(out / branch / "episodes.csv", delimiter=",", ndmin=2)
+            outcomes[branch] = (rows[:, 4], rows[:, 2])
+    return outcomes
+
+
 def summarize(out: Path, fork_at: int, skip: tuple[int, int], branches: Sequence[str], block: int = 25) -> str:
     """Markdown: each branch's success after the fork in blocks of ``block`` episodes, and the
     updates of the parent around the skipped window beside their typical size before the fork."""
     lines = [f"# Counterfactual branches forked at {fork_at:,} env steps", ""]
-    run_csv = next((out / "run").rglob("episodes.csv"))
-    parent = runner.read_episode_log(run_csv)
-    after = parent["timesteps"] > fork_at
-    outcomes = {"main (no change)": (parent["success"][after], parent["steps"][after])}
-    for branch in branches:
-        path = out / branch / "episodes.csv"
-        if path.exists():
-            rows = np.loadtxt(path, delimiter=",", ndmin=2)
-            outcomes[branch] = (rows[:, 4], rows[:, 2])
+    outcomes = branch_outcomes(out, fork_at, branches)
     n = min(len(success) for success, _ in outcomes.values())
     edges = list(range(0, n - block + 1, block))
     lines += [f"Success rate (mean episode length) per {block} episodes after the fork:", ""]
@@ -310,8 +323,9 @@ def summarize(out: Path, fork_at: int, skip: tuple[int, int], branches: Sequence
     lines += ["| " + " | ".join(shown) + " |", "|" + "---|" * len(shown)]
     for row in window:
         lines.append("| " + " | ".join(f"{row[i]:.4g}" if i else f"{int(row[i]):,}" for i in index) + " |")
-    for label, q in (("median before", 50), ("99.9th pct before", 99.9)):
-        lines.append(f"| {label} | " + " | ".join(f"{np.percentile(before[:, i], q):.4g}" for i in index[1:]) + " |")
+    if len(before):
+        for label, q in (("median before", 50), ("99.9th pct before", 99.9)):
+            lines.append(f"| {label} | " + " | ".join(f"{np.percentile(before[:, i], q):.4g}" for i in index[1:]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -319,15 +333,16 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variant", default="remaster", help="Variant of the rerun (default: remaster)")
     parser.add_argument("--seed", type=int, required=True, help="Seed of the run to rerun")
-    parser.add_argument("--sequences", default="RGB", help="Phase sequences of the rerun (default: RGB)")
-    parser.add_argument("--episodes", type=int, required=True, help="Episodes of the rerun's first phase")
-    parser.add_argument("--decay-episodes", type=float, default=3000.0, help="Noise decay of the first phase (default: 3000)")
+    parser.add_argument("--sequence", default="RGB", help="Target order of the rerun's one phase (default: RGB)")
+    parser.add_argument("--episodes", type=int, required=True, help="Episodes of the rerun's phase")
+    parser.add_argument("--decay-episodes", type=float, default=3000.0, help="Noise decay of the phase (default: 3000)")
     parser.add_argument("--fork-at", type=int, required=True, help="Env steps at which to fork the branches")
     parser.add_argument("--skip", type=int, nargs=2, metavar=("LO", "HI"), required=True, help="Env steps whose updates the 'skip' branch undoes")
     parser.add_argument("--child-episodes", type=int, default=150, help="Episodes each branch runs after the fork (default: 150)")
     parser.add_argument("--out", type=Path, required=True, help="Output folder")
     parser.add_argument("--branches", type=parse_branches, default=DEFAULT_BRANCHES, help=f"Branches to fork (default {DEFAULT_BRANCHES})")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+    parser.add_argument("--jobs", type=int, default=1, help="Branches run at once, one process each (default: 1)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", type=parse_override,
                         help="Passed on to the rerun (as `python -m sb3_remaster.experiments run --set`)")
     parser.add_argument("--summarize", action="store_true", help="Only write summary.md of an existing --out")
     args = parser.parse_args(argv)
@@ -346,23 +361,47 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--skip LO ({args.skip[0]}) must not be before --fork-at ({args.fork_at})")
     if "skip" in args.branches and not args.branches["skip"]:  # the built-in skip branch undoes --skip
         args.branches["skip"] = {"skip": tuple(args.skip)}
-    diag = instrument(args.out, args.fork_at, args.child_episodes, args.branches)
-    run_args = ["run", "--variant", args.variant, "--seed", str(args.seed), "--out", str(args.out / "run"), "--no-progress",
-                "--episodes", str(args.episodes), "--sequences", args.sequences, "--decay-episodes", str(args.decay_episodes)]
-    run_args += [item for override in args.overrides for item in ("--set", override)]
-    try:
-        experiments_main(run_args)
-    finally:
-        diag.flush()
-    failed = []
-    for pid, branch in diag.children.items():  # the branches end on their own after --child-episodes
-        _, status = os.waitpid(pid, 0)
-        if os.waitstatus_to_exitcode(status) != 0:
-            failed.append(f"{branch} (see {args.out / branch / 'error.txt'})")
-    if not diag.children:
+    protocol = make_protocol(episodes=[args.episodes], sequences=[args.sequence], decay_episodes=[args.decay_episodes])
+    overrides = dict(args.overrides)
+    common = dict(protocol=protocol, overrides=overrides, torch_threads=1, model_class=CounterfactualReMASTER)
+    parent: list[CounterfactualReMASTER] = []
+
+    def configure_parent(event: str, model: ReMASTER, phase: Phase) -> None:
+        if event == "phase_start":
+            assert isinstance(model, CounterfactualReMASTER)
+            model.configure_branch(args.out / "main")
+            parent[:] = [model]
+        elif event == "phase_end":
+            model.flush_diagnostics()
+
+    # 1. the rerun up to the fork, which leaves a checkpoint there
+    result = run_experiment(
+        args.variant, args.seed, args.out / "run", stop_at_timesteps=args.fork_at, phase_callback=configure_parent, **common
+    )
+    for model in parent:
+        model.flush_diagnostics()
+    if result.status != "interrupted":
         sys.exit(f"the rerun never reached --fork-at {args.fork_at} env steps: no branches")
+    # 2. every branch from a copy of that checkpoint
+    source = _run_dir(args.out / "run", args.variant, args.seed)
+    specs = []
+    for name, changes in args.branches.items():
+        _copy_run(source, _run_dir(args.out / name / "run", args.variant, args.seed))
+        specs.append(dict(name=name, changes=changes, out=str(args.out), variant=args.variant, seed=args.seed,
+                          child_episodes=args.child_episodes, protocol=protocol, overrides=overrides))
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        failed = []
+        for spec, future in [(spec, pool.submit(run_branch, spec)) for spec in specs]:
+            try:
+                future.result()
+            except Exception as error:  # noqa: BLE001  (report every branch, then fail)
+                failed.append(f"{spec['name']}: {error}")
+    # 3. the parent, unchanged, to the end of its phases
+    run_experiment(args.variant, args.seed, args.out / "run", phase_callback=configure_parent, **common)
+    for model in parent:
+        model.flush_diagnostics()
     if failed:
-        sys.exit(f"branches failed: {', '.join(failed)}")
+        sys.exit("branches failed: " + "; ".join(failed))
     write_summary()
 
 

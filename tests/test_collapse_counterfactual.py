@@ -1,11 +1,12 @@
-"""examples/collapse_counterfactual.py: the rerun forks into branches that share every random stream."""
+"""examples/collapse_counterfactual.py: branches resumed from the fork share every random stream."""
 
-import csv
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from sb3_remaster.experiments.run_dir import read_episode_log
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "examples" / "collapse_counterfactual.py"
@@ -15,10 +16,13 @@ from collapse_counterfactual import COLUMNS, load_diagnostics  # noqa: E402
 TINY = ["--set", "policy.level_sizes=[8,4]", "--set", "learning_starts=24", "--set", "batch_size=4",
         "--set", "sequence_length=8", "--set", "env.max_episode_steps=24", "--set", "buffer_size=3000"]
 FORK_AT, SKIP = 100, (110, 130)
+LOG_COLUMNS = ("phase_episode", "timesteps", "steps", "return", "success")
 
 
-def branch_episodes(path: Path) -> list[list[str]]:
-    return [row for row in csv.reader(open(path))]
+def episodes_after_fork(run_root: Path) -> np.ndarray:
+    log = read_episode_log(next(run_root.rglob("episodes.csv")))
+    after = log["timesteps"] > FORK_AT
+    return np.stack([log[column][after] for column in LOG_COLUMNS], axis=1)
 
 
 def test_branches_share_random_streams_and_differ_only_by_their_change(tmp_path):
@@ -30,16 +34,18 @@ def test_branches_share_random_streams_and_differ_only_by_their_change(tmp_path)
     assert result.returncode == 0, result.stderr
     assert (out / "summary.md").read_text().startswith(f"# Counterfactual branches forked at {FORK_AT}")
 
-    # The replica is the parent, episode for episode, after the fork
-    parent = [row for row in csv.DictReader(open(next((out / "run").rglob("episodes.csv"))))]
-    after_fork = [[r["phase_episode"], r["timesteps"], r["steps"], r["return"], r["success"]]
-                  for r in parent if int(r["timesteps"]) > FORK_AT]
-    replica = branch_episodes(out / "replica" / "episodes.csv")
-    assert len(replica) == 5
-    assert replica == after_fork[:5]
+    # The replica is the parent, episode for episode, after the fork (a resumed run is the same run)
+    parent = episodes_after_fork(out / "run")
+    replica = episodes_after_fork(out / "replica" / "run")
+    assert len(replica) >= 5
+    np.testing.assert_array_equal(replica, parent[: len(replica)])
+    # and so are the updates: the parent's diagnostics after the fork are the replica's
+    main_rows, replica_rows = load_diagnostics(out / "main"), load_diagnostics(out / "replica")
+    ts = COLUMNS.index("timesteps")
+    main_after = main_rows[main_rows[:, ts] >= replica_rows[0, ts]][: len(replica_rows)]
+    np.testing.assert_array_equal(main_after, replica_rows)
 
     # Skip: the same updates as the replica until its window, flagged inside it, different after it
-    ts = COLUMNS.index("timesteps")
     skipped = COLUMNS.index("skipped")
     rows = {name: load_diagnostics(out / name) for name in ("replica", "skip", "clip")}
     n = min(len(r) for r in rows.values())

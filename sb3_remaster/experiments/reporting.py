@@ -34,12 +34,12 @@ from sb3_remaster.experiments.run_dir import (
     CSV_FILE,
     DONE_FILE,
     PROGRESS_FILE,
+    LOG_INTERVAL_EPISODES,
     TB_DIR,
     RunDir,
     read_episode_log,
     read_json,
 )
-from sb3_remaster.experiments.runner import LOG_INTERVAL_EPISODES
 from sb3_remaster.experiments.variants import VARIANTS
 
 #: Episodes at the end of a phase over which its final success rate is taken (the paper's).

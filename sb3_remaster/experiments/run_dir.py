@@ -51,6 +51,8 @@ LOCK_FILE = ".lock"
 FINAL_MODEL = "model_final.zip"
 #: File name of the model at the end of phase k (``RunDir.phase_model``).
 PHASE_MODEL_PATTERN = "model_phase{}.zip"
+#: Episodes between two TensorBoard dumps of a run; a dump holds the last update's ``train/`` statistics.
+LOG_INTERVAL_EPISODES = 10
 _PHASE_MODEL_RE = re.compile(r"^model_phase(\d+)\.zip$")
 
 #: Columns of ``episodes.csv``, one row per finished episode.

@@ -37,6 +37,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import sb3_remaster
+from sb3_remaster.envs import ENV_ID
 from sb3_remaster.experiments.checkpoint import BUFFER_FILE, MODEL_FILE, Checkpoints, CheckpointState
 from sb3_remaster.experiments.overrides import (
     MODEL_KEYS,
@@ -55,6 +56,7 @@ from sb3_remaster.experiments.run_dir import (
     DONE_FILE,
     ERROR_FILE,
     FINAL_MODEL,
+    LOG_INTERVAL_EPISODES,
     PROGRESS_FILE,
     TB_DIR,
     EpisodeLog,
@@ -66,6 +68,7 @@ from sb3_remaster.experiments.run_dir import (
     read_json,
     write_json_atomic,
 )
+from sb3_remaster.experiments.reporting import final_success
 from sb3_remaster.experiments.variants import PHASE_HOOKS, Variant, get_variant
 from sb3_remaster.remaster import ReMASTER
 
@@ -95,7 +98,6 @@ __all__ = [
     "build_model",
     "check_plan",
     "check_run_dir",
-    "final_success_rates",
     "make_config",
     "make_env",
     "model_class_name",
@@ -108,9 +110,6 @@ __all__ = [
     "write_json_atomic",
 ]
 
-ENV_ID = "SequentialTargets-v0"
-#: Episodes between two TensorBoard dumps; a dump holds the last update's ``train/`` statistics.
-LOG_INTERVAL_EPISODES = 10
 
 
 # ----- identity of a run ---------------------------------------------------------------------------
@@ -247,12 +246,14 @@ class _ProtocolCallback(BaseCallback):
     def _on_training_start(self) -> None:
         # The phase's episode budget as a learn() from the phase's start counts it (a resumed
         # learn() gets only the episodes left), for the progress the schedules read
-        self._budget = (self.model._episode_num - self.run.phase_episodes, self.phase.episodes)
+        self._budget = (self.model.episode_num - self.run.phase_episodes, self.phase.episodes)
 
     def _on_rollout_start(self) -> None:
         assert self._budget is not None
         self.model.set_episode_budget(*self._budget)
         run = self.run
+        if run.stop_at_timesteps is not None and self.model.num_timesteps >= run.stop_at_timesteps:
+            run.stop_requested = True
         if run.stop_requested or (self._episode_ended and run.checkpoint_due()):
             run.checkpoint(self.model, mid_phase=True)
             self._episode_ended = False
@@ -286,6 +287,7 @@ class _Run:
         phase_callback: PhaseCallback | None,
         callbacks: Callable[[ReMASTER, Phase], list[BaseCallback]] | None,
         model_class: type[ReMASTER] = ReMASTER,
+        stop_at_timesteps: int | None = None,
     ) -> None:
         self.variant = variant
         self.seed = int(seed)
@@ -300,6 +302,7 @@ class _Run:
         self.phase_callback = phase_callback
         self.extra_callbacks = callbacks
         self.model_class = model_class
+        self.stop_at_timesteps = stop_at_timesteps
         self.checkpoints = run_dir.checkpoints
         self.phases = [phase for phase in protocol if variant.runs_phase(phase.index)]
         self.stop_requested = False
@@ -538,7 +541,7 @@ class _Run:
         final = {}
         for phase in self.phases:
             success = log["success"][log["phase"] == phase.index]
-            final[str(phase.index)] = float(np.mean(success[-1000:])) if len(success) else None
+            final[str(phase.index)] = final_success(success) if len(success) else None
         self.run_dir.write_done(
             {
                 "variant": self.variant.name,
@@ -670,6 +673,7 @@ def run_experiment(
     phase_callback: PhaseCallback | None = None,
     callbacks: Callable[[ReMASTER, Phase], list[BaseCallback]] | None = None,
     model_class: type[ReMASTER] = ReMASTER,
+    stop_at_timesteps: int | None = None,
 ) -> RunResult:
     """
     Run one agent of ``variant`` through ``protocol`` into ``out/<variant>/seed_<seed>``, resuming
@@ -698,6 +702,9 @@ def run_experiment(
     :param callbacks: ``callbacks(model, phase)`` returns extra SB3 callbacks for a phase's ``learn``.
     :param model_class: The algorithm, ``ReMASTER`` or a subclass (its ``__init__`` takes
         ReMASTER's arguments; overrides may also set its own). Part of the run's identity.
+    :param stop_at_timesteps: Stop as on a signal (checkpoint, return ``"interrupted"``) at the first
+        point between two rollouts at or after this many env steps of the run; a rerun resumes there
+        (``examples/collapse_counterfactual.py`` forks runs this way).
     :return: What happened (``RunResult``).
     """
     variant = get_variant(variant)
@@ -706,6 +713,8 @@ def run_experiment(
     protocol = PAPER_PROTOCOL if protocol is None else protocol
     if not checkpoint_minutes >= 0:
         raise ValueError(f"checkpoint_minutes must be >= 0, got {checkpoint_minutes}")
+    if stop_at_timesteps is not None and not (isinstance(stop_at_timesteps, int) and stop_at_timesteps >= 0):
+        raise ValueError(f"stop_at_timesteps must be None or an integer >= 0, got {stop_at_timesteps!r}")
     settings = resolve_settings(variant, overrides, model_class=model_class)
     check_plan(variant, protocol, settings)
     config = make_config(variant, seed, protocol, settings, model_class=model_class)
@@ -744,6 +753,7 @@ def run_experiment(
             phase_callback,
             callbacks,
             model_class=model_class,
+            stop_at_timesteps=stop_at_timesteps,
         )
         try:
             with _stop_on_signals(run, handle_signals):
@@ -755,12 +765,3 @@ def run_experiment(
                     progress = run_dir.read_progress() or {}
                     run_dir.write_progress({**progress, "status": "failed", "error": repr(error)})
             raise
-
-
-def final_success_rates(log: Mapping[str, np.ndarray], last: int = 1000) -> dict[int, float]:
-    """Mean success over the last ``last`` episodes of each phase in an episode log."""
-    rates = {}
-    for phase in np.unique(log["phase"]):
-        success = log["success"][log["phase"] == phase]
-        rates[int(phase)] = float(np.mean(success[-last:])) if len(success) else math.nan
-    return rates
