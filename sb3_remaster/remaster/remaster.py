@@ -14,8 +14,8 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from tqdm.rich import tqdm
 from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
+from tqdm.rich import tqdm
 
 from sb3_remaster.common.buffers import SequenceReplayBuffer
 from sb3_remaster.common.noise import AnnealedOUNoise
@@ -899,7 +899,7 @@ class ReMASTER(OffPolicyAlgorithm):
         spaces_rngs = ((self.action_space, "action_space_rng"), (self.observation_space, "observation_space_rng"))
         for space, key in spaces_rngs:
             if state[key] is not None and space is not None:
-                space._np_random = deepcopy(state[key])
+                space._np_random = deepcopy(state[key])  # gymnasium has no public setter for it
         self._apply_noise_schedules()
         rngs = state["global_rngs"]
         random.setstate(rngs["python"])
