@@ -13,9 +13,8 @@ import argparse
 import time
 
 import torch as th
-from torch.profiler import ProfilerActivity, profile
-
 from throughput import filled_remaster
+from torch.profiler import ProfilerActivity, profile
 
 #: Operator kinds for the summary; anything not listed counts as "other".
 KINDS = {
@@ -64,7 +63,10 @@ def main() -> None:
     events.sort(key=lambda e: -e.self_cpu_time_total)
     print(f"{'operator':40s} {'calls/update':>12s} {'self ms/update':>15s}")
     for event in events[: args.rows]:
-        print(f"{event.key:40s} {event.count / args.updates:12.1f} {event.self_cpu_time_total / 1e3 / args.updates:15.3f}")
+        print(
+            f"{event.key:40s} {event.count / args.updates:12.1f}"
+            f" {event.self_cpu_time_total / 1e3 / args.updates:15.3f}"
+        )
 
     def kind_of(name: str) -> str:
         return next((kind for kind, ops in KINDS.items() if name in ops), "other")

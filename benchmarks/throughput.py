@@ -37,7 +37,6 @@ from sb3_remaster import ReMASTER
 from sb3_remaster.envs import ENV_ID  # noqa: E402
 
 
-
 class TimeAfterWarmup(BaseCallback):
     """Clock from the first step after ``warmup`` steps to the end of training."""
 
@@ -104,7 +103,13 @@ def machine() -> dict:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    return dict(cpu=cpu, cores=os.cpu_count(), torch=th.__version__, threads=th.get_num_threads(), python=platform.python_version())
+    return dict(
+        cpu=cpu,
+        cores=os.cpu_count(),
+        torch=th.__version__,
+        threads=th.get_num_threads(),
+        python=platform.python_version(),
+    )
 
 
 def main() -> None:
@@ -122,7 +127,9 @@ def main() -> None:
         print(f"{key:32s} {value:10.2f} {unit}", flush=True)
 
     # Training throughput, warm-up excluded
-    report("remaster_steps_per_s", training_throughput(ReMASTER("MtsrnnPolicy", ENV_ID, seed=0), 2560, steps), "steps/s")
+    report(
+        "remaster_steps_per_s", training_throughput(ReMASTER("MtsrnnPolicy", ENV_ID, seed=0), 2560, steps), "steps/s"
+    )
     lstm = ReMASTER("MtsrnnPolicy", ENV_ID, policy_kwargs=dict(rnn_type="lstm"), seed=0)
     report("lstm_steps_per_s", training_throughput(lstm, 2560, steps), "steps/s")
     report("sac_steps_per_s", training_throughput(SAC("MlpPolicy", ENV_ID, seed=0), 100, steps), "steps/s")

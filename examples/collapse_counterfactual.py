@@ -88,9 +88,13 @@ def parse_branches(text: str) -> dict[str, dict[str, Any]]:
     for item in text.split(","):
         name, _, settings = item.partition(":")
         if name in branches or name in ("main", "run") or not name.isidentifier():
-            raise argparse.ArgumentTypeError(f"branch names must be distinct identifiers other than main and run, got {name!r}")
+            raise argparse.ArgumentTypeError(
+                f"branch names must be distinct identifiers other than main and run, got {name!r}"
+            )
         if not settings and name not in ("replica", "skip"):
-            raise argparse.ArgumentTypeError(f"branch {name!r} needs settings (NAME:KEY=VALUE) or must be replica or skip")
+            raise argparse.ArgumentTypeError(
+                f"branch {name!r} needs settings (NAME:KEY=VALUE) or must be replica or skip"
+            )
         changes: dict[str, Any] = {}
         for setting in filter(None, settings.split(";")):
             key, _, value = setting.partition("=")
@@ -183,7 +187,9 @@ class CounterfactualReMASTER(ReMASTER):
             self.target_policy.load_state_dict(saved[3])
         return stats
 
-    def _on_gradient_step(self, data: SequenceReplayBufferSamples, targets: TrainingTargets, stats: UpdateStats) -> None:
+    def _on_gradient_step(
+        self, data: SequenceReplayBufferSamples, targets: TrainingTargets, stats: UpdateStats
+    ) -> None:
         if self.diagnostics_dir is None:
             return
         live = data.mask.bool()
@@ -247,7 +253,9 @@ def _copy_run(source: RunDir, target: RunDir) -> None:
     """A branch's copy of the parent's run folder at the fork: small files copied, the checkpoint's
     large files hard-linked (checkpoints are replaced, never written in place)."""
     target.root.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(source.root, target.root, ignore=shutil.ignore_patterns(".lock", source.checkpoints.root.name, "tb"))
+    shutil.copytree(
+        source.root, target.root, ignore=shutil.ignore_patterns(".lock", source.checkpoints.root.name, "tb")
+    )
     shutil.copytree(source.checkpoints.root, target.checkpoints.root, copy_function=os.link)
 
 
@@ -276,7 +284,9 @@ def run_branch(spec: dict[str, Any]) -> str:
     for model in models:
         model.flush_diagnostics()
     if result.status == "finished":
-        raise RuntimeError(f"branch {name}: the phase ended before --child-episodes ({spec['child_episodes']}) episodes")
+        raise RuntimeError(
+            f"branch {name}: the phase ended before --child-episodes ({spec['child_episodes']}) episodes"
+        )
     return name
 
 
@@ -325,25 +335,50 @@ def summarize(out: Path, fork_at: int, skip: tuple[int, int], branches: Sequence
         lines.append("| " + " | ".join(f"{row[i]:.4g}" if i else f"{int(row[i]):,}" for i in index) + " |")
     if len(before):
         for label, q in (("median before", 50), ("99.9th pct before", 99.9)):
-            lines.append(f"| {label} | " + " | ".join(f"{np.percentile(before[:, i], q):.4g}" for i in index[1:]) + " |")
+            lines.append(
+                f"| {label} | " + " | ".join(f"{np.percentile(before[:, i], q):.4g}" for i in index[1:]) + " |"
+            )
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--variant", default="remaster", help="Variant of the rerun (default: remaster)")
     parser.add_argument("--seed", type=int, required=True, help="Seed of the run to rerun")
     parser.add_argument("--sequence", default="RGB", help="Target order of the rerun's one phase (default: RGB)")
     parser.add_argument("--episodes", type=int, required=True, help="Episodes of the rerun's phase")
     parser.add_argument("--decay-episodes", type=float, default=3000.0, help="Noise decay of the phase (default: 3000)")
     parser.add_argument("--fork-at", type=int, required=True, help="Env steps at which to fork the branches")
-    parser.add_argument("--skip", type=int, nargs=2, metavar=("LO", "HI"), required=True, help="Env steps whose updates the 'skip' branch undoes")
-    parser.add_argument("--child-episodes", type=int, default=150, help="Episodes each branch runs after the fork (default: 150)")
+    parser.add_argument(
+        "--skip",
+        type=int,
+        nargs=2,
+        metavar=("LO", "HI"),
+        required=True,
+        help="Env steps whose updates the 'skip' branch undoes",
+    )
+    parser.add_argument(
+        "--child-episodes", type=int, default=150, help="Episodes each branch runs after the fork (default: 150)"
+    )
     parser.add_argument("--out", type=Path, required=True, help="Output folder")
-    parser.add_argument("--branches", type=parse_branches, default=DEFAULT_BRANCHES, help=f"Branches to fork (default {DEFAULT_BRANCHES})")
+    parser.add_argument(
+        "--branches",
+        type=parse_branches,
+        default=DEFAULT_BRANCHES,
+        help=f"Branches to fork (default {DEFAULT_BRANCHES})",
+    )
     parser.add_argument("--jobs", type=int, default=1, help="Branches run at once, one process each (default: 1)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", type=parse_override,
-                        help="Passed on to the rerun (as `python -m sb3_remaster.experiments run --set`)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        type=parse_override,
+        help="Passed on to the rerun (as `python -m sb3_remaster.experiments run --set`)",
+    )
     parser.add_argument("--summarize", action="store_true", help="Only write summary.md of an existing --out")
     args = parser.parse_args(argv)
 
@@ -376,7 +411,12 @@ def main(argv: list[str] | None = None) -> None:
 
     # 1. the rerun up to the fork, which leaves a checkpoint there
     result = run_experiment(
-        args.variant, args.seed, args.out / "run", stop_at_timesteps=args.fork_at, phase_callback=configure_parent, **common
+        args.variant,
+        args.seed,
+        args.out / "run",
+        stop_at_timesteps=args.fork_at,
+        phase_callback=configure_parent,
+        **common,
     )
     for model in parent:
         model.flush_diagnostics()

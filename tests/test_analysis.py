@@ -17,6 +17,7 @@ from sb3_remaster.analysis import (
     EpisodeRecording,
     RecordEpisodesCallback,
     average_segment_states,
+    commands,
     dwell_target,
     first_target_reached,
     make_scenes,
@@ -27,7 +28,6 @@ from sb3_remaster.analysis import (
     recording_consistency,
     segment_midpoints,
 )
-from sb3_remaster.analysis import commands
 from sb3_remaster.analysis.__main__ import main
 
 SMALL = dict(learning_starts=64, buffer_size=4000, sequence_length=8, batch_size=4)

@@ -205,7 +205,7 @@ def test_phase_changes_reset_buffer_and_schedules_keep_weights(tmp_path):
         assert same_state(end_opts, start_opts)  # optimiser state (RMSProp statistics) carried over
         assert end_opts[0]["state"]  # ... and it is not empty
     # The warm-up repeats in every phase: no update in its first `learning_starts` steps, updates after
-    for phase, log in steps.items():
+    for _phase, log in steps.items():
         updates_at_start = log[0][1]
         assert all(n == updates_at_start for t, n in log if t <= TINY["learning_starts"])
         assert log[-1][1] > updates_at_start
@@ -463,7 +463,10 @@ def test_run_killed_mid_phase_resumes_without_repeating(tmp_path):
     assert whole.returncode == 0, whole.stdout + whole.stderr
 
     def rows(path):
-        return [line.rsplit(",", 1)[0] for line in (path / "remaster" / "seed_3" / "episodes.csv").read_text().splitlines()]
+        return [
+            line.rsplit(",", 1)[0]
+            for line in (path / "remaster" / "seed_3" / "episodes.csv").read_text().splitlines()
+        ]
 
     assert rows(tmp_path) == rows(other)
 
@@ -552,7 +555,9 @@ def test_an_extension_killed_half_way_completes_on_rerun(tmp_path, monkeypatch, 
 
 def test_a_sweep_extends_finished_runs_and_control_runs_cannot_be_extended(tmp_path):
     run_dir = _finished_phase1(tmp_path)
-    result = run_sweep(["remaster"], [0], tmp_path, protocol=TINY_PROTOCOL, overrides=TINY, workers=1, show_progress=False)
+    result = run_sweep(
+        ["remaster"], [0], tmp_path, protocol=TINY_PROTOCOL, overrides=TINY, workers=1, show_progress=False
+    )
     assert result.finished == ["remaster seed 0"], result
     assert len(read_episode_log(run_dir / "episodes.csv")["phase"]) == 9
     control = make_protocol([3, 3, 3], decay_episodes=[30, 10, 10])
@@ -614,7 +619,9 @@ def test_a_run_without_its_checkpoint_restarts_after_its_last_finished_phase(tmp
     else:
         phase1_lines = [line for line in (run_dir / "episodes.csv").read_text().splitlines() if line.startswith("1,")]
         result = run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY)
-        assert [line for line in (run_dir / "episodes.csv").read_text().splitlines() if line.startswith("1,")] == phase1_lines
+        assert [
+            line for line in (run_dir / "episodes.csv").read_text().splitlines() if line.startswith("1,")
+        ] == phase1_lines
     assert result.status == "finished"
     log = read_episode_log(run_dir / "episodes.csv")
     assert list(log["phase"]) == [1] * 3 + [2] * 3 + [3] * 3 and list(log["episode"]) == list(range(9))

@@ -27,7 +27,10 @@ def paper_results():
 
 def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     for variant, seed in (("remaster", 0), ("remaster", 1), ("lstm", 0), ("control", 0)):
-        assert run_experiment(variant, seed, tmp_path / "runs", protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
+        assert (
+            run_experiment(variant, seed, tmp_path / "runs", protocol=TINY_PROTOCOL, overrides=TINY).status
+            == "finished"
+        )
     # The tiny runs end before their first TensorBoard dump (every 10 episodes): log one run's updates
     # here, one dump per episode, valued at its env step, none in phase 2
     run_dir = tmp_path / "runs" / "remaster" / "seed_0"
@@ -44,7 +47,8 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     code = paper_results.main(
         [
             "--results", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--doc", str(doc),
-            "--discussion", str(discussion), "--consistency-episodes", "4", "--clamp-episodes", "2", "--allow-overrides",
+            "--discussion", str(discussion), "--consistency-episodes", "4", "--clamp-episodes", "2",
+            "--allow-overrides",
         ]
     )
     assert code == 0
@@ -56,7 +60,9 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     assert "## Training diagnostics" in page and "![training diagnostics]" in page
     with open(tmp_path / "out" / "training_diagnostics.csv", newline="") as file:
         diagnostics = list(csv.DictReader(file))
-    assert [(row["variant"], row["seed"], row["phase"]) for row in diagnostics] == [("remaster", "0", str(p)) for p in (1, 2, 3)]
+    assert [(row["variant"], row["seed"], row["phase"]) for row in diagnostics] == [
+        ("remaster", "0", str(p)) for p in (1, 2, 3)
+    ]
     for row in diagnostics:  # the mean of the dumps in the last 20% of the phase's steps, from its start
         phase = int(row["phase"])
         start = log["timesteps"][log["phase"] < phase].max(initial=0)

@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_remaster.analysis import clamping, consistency as consistency_, plots
+from sb3_remaster.analysis import clamping, plots
+from sb3_remaster.analysis import consistency as consistency_
 from sb3_remaster.analysis.recording import EpisodeRecording, record_episodes
 from sb3_remaster.experiments.reporting import write_csv
 

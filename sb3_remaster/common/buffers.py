@@ -66,7 +66,10 @@ class SequenceReplayBuffer(ReplayBuffer):
             raise ValueError(f"SequenceReplayBuffer needs a Box observation_space, got {observation_space}")
         if optimize_memory_usage:
             raise ValueError("optimize_memory_usage=True is not supported by SequenceReplayBuffer; use False")
-        if not (isinstance(sequence_length, (int, np.integer)) and not isinstance(sequence_length, bool)) or sequence_length < 1:
+        if (
+            not (isinstance(sequence_length, (int, np.integer)) and not isinstance(sequence_length, bool))
+            or sequence_length < 1
+        ):
             raise ValueError(f"sequence_length must be an integer >= 1, got {sequence_length!r}")
         if pad_episodes and n_envs != 1:
             raise ValueError(f"pad_episodes=True needs n_envs=1 (rows are shared by the envs), got n_envs={n_envs}")

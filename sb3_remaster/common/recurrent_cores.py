@@ -160,7 +160,8 @@ class MTSRNN(RecurrentCore):
         # Plain lists of the same Parameter objects: indexing ParameterLists costs more than a
         # step's arithmetic when acting (optimisers, load_state_dict and .to() update in place).
         self._parameter_lists = tuple(
-            list(group) for group in (self.recurrent_weights, self.bottom_up_weights, self.top_down_weights, self.biases)
+            list(group)
+            for group in (self.recurrent_weights, self.bottom_up_weights, self.top_down_weights, self.biases)
         )
 
         # Initialisation of the original code (spec 2.1): truncated normal inputs, small uniform rest.

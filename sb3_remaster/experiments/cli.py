@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from sb3_remaster.experiments.overrides import parse_override
 from sb3_remaster.experiments.protocol import (
     PAPER_DECAY_EPISODES,
     PAPER_EPISODES,
@@ -17,7 +18,6 @@ from sb3_remaster.experiments.protocol import (
     parse_names,
     parse_seeds,
 )
-from sb3_remaster.experiments.overrides import parse_override
 from sb3_remaster.experiments.variants import VARIANTS
 
 __all__ = ["build_parser", "main", "parse_override"]
@@ -116,7 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--variants", type=parse_names, default=None, help="only these variants")
     plot.add_argument("--output", default=None, help="output path prefix (default DIR/success_rate)")
     plot.add_argument(
-        "--complete-only", action="store_true", help="curves only of phases that a run finished (not of runs still going)"
+        "--complete-only",
+        action="store_true",
+        help="curves only of phases that a run finished (not of runs still going)",
     )
 
     listing = commands.add_parser("variants", help="list the variants and the arguments they set")

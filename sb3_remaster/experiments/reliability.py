@@ -77,7 +77,11 @@ ARMS: dict[str, Arm] = {
         Arm("actor_target_clip", "actor targets clipped to the action range [-1, 1]", {"actor_target_clip": 1.0}),
         Arm("max_grad_norm_1", "each loss's gradient clipped to norm 1", {"max_grad_norm": 1.0}),
         Arm("rho_max_1", "importance ratio truncated at 1 instead of 16", {"rho_max": 1.0}),
-        Arm("target_network", "a Polyak-averaged target network (tau 0.005) for the target passes", {"target_tau": 0.005}),
+        Arm(
+            "target_network",
+            "a Polyak-averaged target network (tau 0.005) for the target passes",
+            {"target_tau": 0.005},
+        ),
         Arm(
             "original_replay",
             "the original's replay: L-1 padding rows of capacity per episode, the newest 153 rows never "
@@ -139,7 +143,10 @@ def run_dirs(root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT)
     for arm in ARMS:
         for seed_dir in sorted((root / arm).glob("remaster/seed_*")):
             found[(arm, int(seed_dir.name.split("_")[1]))] = seed_dir
-    return [(arm, seed, path) for (arm, seed), path in sorted(found.items(), key=lambda item: (list(ARMS).index(item[0][0]), item[0][1]))]
+    return [
+        (arm, seed, path)
+        for (arm, seed), path in sorted(found.items(), key=lambda item: (list(ARMS).index(item[0][0]), item[0][1]))
+    ]
 
 
 def phase1_success(run_dir: Path) -> np.ndarray:
@@ -246,7 +253,10 @@ def collapse_timeline(
 
 
 def plot_collapse_diagnostics(
-    run_dirs: Mapping[str, Path], path: Path, tags: Sequence[str] = DIAGNOSTIC_TAGS, span: tuple[int, int] = (-1500, 600)
+    run_dirs: Mapping[str, Path],
+    path: Path,
+    tags: Sequence[str] = DIAGNOSTIC_TAGS,
+    span: tuple[int, int] = (-1500, 600),
 ) -> None:
     """One panel per tag: its logged values against episodes from each collapse's start, one line per
     (run, collapse), with the run's 100-episode success rate in the top panel."""
@@ -313,7 +323,9 @@ def _summary(args: argparse.Namespace) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m sb3_remaster.experiments.reliability", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_remaster.experiments.reliability", description=__doc__.split("\n\n")[0]
+    )
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("arms", help="list the arms and what each changes")
     run = commands.add_parser("run", help="run seeds of one arm (resumable; SIGTERM stops after a checkpoint)")

@@ -33,8 +33,8 @@ from sb3_remaster.experiments.run_dir import (
     CONFIG_FILE,
     CSV_FILE,
     DONE_FILE,
-    PROGRESS_FILE,
     LOG_INTERVAL_EPISODES,
+    PROGRESS_FILE,
     TB_DIR,
     RunDir,
     read_episode_log,
@@ -693,7 +693,10 @@ def claims_rows(report: PaperResults) -> list[list[str]]:
         target_rows.append(
             [
                 "The LSTM's success falls in the later phases",
-                "the alternatives' \"performance and consistency ... decreased significantly in later phases\" (Table 1 text)",
+                (
+                    "the alternatives' \"performance and consistency ... decreased significantly in later phases\""
+                    " (Table 1 text)"
+                ),
                 " → ".join(_fmt(*value) for value in lstm),
                 verdict(lstm[0][0] > lstm[1][0] > lstm[2][0], min(value[2] for value in lstm)),
             ]
@@ -704,7 +707,9 @@ def claims_rows(report: PaperResults) -> list[list[str]]:
         pairs = [
             (by_run[(run.variant, run.seed, 1)], by_run[(run.variant, run.seed, phase)])
             for run in report.runs
-            if run.variant == "remaster" and (run.variant, run.seed, 1) in by_run and (run.variant, run.seed, phase) in by_run
+            if run.variant == "remaster"
+            and (run.variant, run.seed, 1) in by_run
+            and (run.variant, run.seed, phase) in by_run
         ]
         if not pairs:
             continue
@@ -722,7 +727,8 @@ def claims_rows(report: PaperResults) -> list[list[str]]:
     control = report.speed_rows("control", 3)
     relearned = report.speed_rows("remaster", 3)
     if control and relearned:
-        scratch, again = mean_sem([r["early_success"] for r in control]), mean_sem([r["early_success"] for r in relearned])
+        scratch = mean_sem([r["early_success"] for r in control])
+        again = mean_sem([r["early_success"] for r in relearned])
         target_rows.append(
             [
                 "Phase 3 relearned faster than the same task learned from fresh weights with the same "

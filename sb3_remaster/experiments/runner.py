@@ -16,7 +16,6 @@ run stopped and resumed any number of times writes the ``episodes.csv`` of the u
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import signal
 import time
@@ -47,6 +46,7 @@ from sb3_remaster.experiments.overrides import (
     resolve_settings,
 )
 from sb3_remaster.experiments.protocol import PAPER_PROTOCOL, Phase, Protocol, derive_seed
+from sb3_remaster.experiments.reporting import final_success
 from sb3_remaster.experiments.run_dir import (
     CHECKPOINT_DIR,
     COMPARED_CONFIG_KEYS,
@@ -68,7 +68,6 @@ from sb3_remaster.experiments.run_dir import (
     read_json,
     write_json_atomic,
 )
-from sb3_remaster.experiments.reporting import final_success
 from sb3_remaster.experiments.variants import PHASE_HOOKS, Variant, get_variant
 from sb3_remaster.remaster import ReMASTER
 

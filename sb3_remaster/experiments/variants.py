@@ -160,13 +160,19 @@ class Variant:
         return "; ".join(parts) if parts else "(the defaults: the paper's settings)"
 
 
-_LF = "low-level weights frozen in phase 3 (W_yu, W11, b_u1, policy head, low value head; W12, W21 and the high level learn)"
+_LF = (
+    "low-level weights frozen in phase 3 (W_yu, W11, b_u1, policy head, low value head;"
+    " W12, W21 and the high level learn)"
+)
 
 _VARIANT_LIST = [
     Variant(
         "remaster",
         "ReMASTER",
-        "the paper's model: 2-level MTSRNN (100, 50), tau (2, 8), gamma (0.92, 0.98), neuronal noise 0.2 on both levels",
+        (
+            "the paper's model: 2-level MTSRNN (100, 50), tau (2, 8), gamma (0.92, 0.98),"
+            " neuronal noise 0.2 on both levels"
+        ),
         "Fig. 2b, Fig. 4b-d, Table 1; reference in Fig. 6, A4, A5",
     ),
     Variant(
@@ -255,7 +261,10 @@ _VARIANT_LIST = [
     Variant(
         "medium",
         "Medium tau and gamma",
-        "both levels at the middle timescale: tau (4, 4), gamma (0.96, 0.96), the geometric means (as the LSTM's gamma)",
+        (
+            "both levels at the middle timescale: tau (4, 4), gamma (0.96, 0.96),"
+            " the geometric means (as the LSTM's gamma)"
+        ),
         "Fig. 6",
         model_kwargs={"gamma": (0.96, 0.96)},
         policy_kwargs={"timescales": (4.0, 4.0)},

@@ -12,7 +12,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_remaster.common.optim import RMSpropTF
-from sb3_remaster.common.recurrent_cores import LSTMCore, MTSRNN, RecurrentCore
+from sb3_remaster.common.recurrent_cores import MTSRNN, LSTMCore, RecurrentCore
 from sb3_remaster.common.type_aliases import ReplayOutputs, RNNState
 
 RNN_TYPES = ("mtsrnn", "lstm")
@@ -309,7 +309,9 @@ class ReMASTERPolicy(BasePolicy):
         for k, loss in enumerate(losses):
             grads = th.autograd.grad(loss, head_params + outputs, retain_graph=k < len(losses) - 1, allow_unused=True)
             head_grads.append(grads[: len(head_params)])
-            output_grads.append([th.zeros_like(o) if g is None else g for o, g in zip(outputs, grads[len(head_params) :])])
+            output_grads.append(
+                [th.zeros_like(o) if g is None else g for o, g in zip(outputs, grads[len(head_params) :])]
+            )
         # Then the core's backward through the recurrence; per level: (K, seq_len, batch, size_l)
         stacked = [th.stack([per_loss[level] for per_loss in output_grads]) for level in range(len(outputs))]
         core_grads = self.core.sequence_gradients(x, state, level_outputs, stacked)
