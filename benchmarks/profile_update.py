@@ -1,10 +1,17 @@
 """
-Where an update's time goes: the torch profiler over ReMASTER updates at the paper's settings, one
-torch thread. Prints the operators by self CPU time and their calls per update (counting the calls
-an operator makes inside another, such as the ``mm`` inside ``matmul``; the counts do not depend on
-the machine's load, the times do), then per kind of operator its calls from Python (not nested)
-and self time, beside the unprofiled wall time of an update (the gap is Python and what torch does
-between operators, less the profiler's own overhead inside them).
+Where an update's time goes, at the paper's settings, one torch thread.
+
+First the update's parts, each timed on its own through the public pieces an update is made of
+(median of ``--updates`` calls): replay sampling, the neuronal noise, the no-grad replay passes,
+the targets, the heads and losses with the core's backward (and the core's backward alone), and
+the two optimiser steps, beside a whole ``train()`` update; for the compiled CPU kernels (the
+default on the CPU) and for ``cpu_kernels=False`` (PyTorch throughout) in the same run.
+
+Then the torch profiler over updates of the PyTorch path: the operators by self CPU time and their
+calls per update (counting the calls an operator makes inside another, such as the ``mm`` inside
+``matmul``; the counts do not depend on the machine's load, the times do), then per kind of
+operator its calls from Python (not nested) and self time, beside the unprofiled wall time of an
+update (the gap is Python and what torch does between operators, less the profiler's own overhead).
 
     python benchmarks/profile_update.py [--updates 30] [--rows 25]
 """
@@ -12,8 +19,9 @@ between operators, less the profiler's own overhead inside them).
 import argparse
 import time
 
+import numpy as np
 import torch as th
-from throughput import filled_remaster
+from throughput import filled_remaster, timed
 from torch.profiler import ProfilerActivity, profile
 
 #: Operator kinds for the summary; anything not listed counts as "other".
@@ -38,6 +46,62 @@ KINDS = {
 }
 
 
+def update_parts_ms(model, repeats: int) -> dict[str, float]:
+    """Milliseconds of each part of one update (the steps of ``ReMASTER.gradient_step``)."""
+    policy, batch_size = model.policy, model.batch_size
+    data = model.replay_buffer.sample(batch_size)
+    seq_len, n_seq = data.mask.shape
+    noise = policy.core.draw_noise(seq_len + 1, 3 * n_seq)
+    training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
+
+    def replay():
+        return policy.replay(data.observations, data.next_observations, data.initial_states, noise, True)
+
+    passes = replay()
+    targets = model.targets_from_replay(data, passes)
+
+    def losses(values, means):
+        value_errors = (targets.values - values) ** 2 * data.mask
+        mean_errors = (targets.means - means) ** 2 * data.mask.unsqueeze(-1)
+        return value_errors.mean(), mean_errors.mean()
+
+    def gradients():
+        return policy.loss_gradients(
+            data.observations, data.initial_states, losses, noise=training_noise, level_outputs=passes.training_outputs
+        )
+
+    _, (critic_grads, actor_grads) = gradients()
+    params = policy.trainable_parameters()
+    x = policy.flatten_observations(data.observations)
+    outputs = passes.training_outputs
+    output_grads = [th.randn(2, *o.shape) for o in outputs]
+
+    def optimizer_steps():
+        for optimizer, grads in ((policy.critic_optimizer, critic_grads), (policy.actor_optimizer, actor_grads)):
+            for param, grad in zip(params, grads):
+                param.grad = grad
+            optimizer.step()
+        policy.zero_grad(set_to_none=True)
+
+    snapshot = [p.detach().clone() for p in params]
+    parts = {
+        "replay sampling (16 windows)": lambda: model.replay_buffer.sample(batch_size),
+        "neuronal noise (3 passes)": lambda: policy.core.draw_noise(seq_len + 1, 3 * n_seq),
+        "replay passes (no grad, 3 blocks)": replay,
+        "targets": lambda: model.targets_from_replay(data, passes),
+        "heads, losses and backward": gradients,
+        "  of which the core's backward": lambda: policy.core.sequence_gradients(x, data.initial_states, outputs,
+                                                                                   output_grads),
+        "both optimiser steps": optimizer_steps,
+        "whole update (train, 1 step)": lambda: model.train(gradient_steps=1, batch_size=batch_size),
+    }
+    result = {name: 1e3 * timed(fn, repeats) for name, fn in parts.items()}
+    with th.no_grad():  # leave the weights as they were
+        for param, value in zip(params, snapshot):
+            param.copy_(value)
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--updates", type=int, default=30, help="updates profiled")
@@ -45,6 +109,15 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     model = filled_remaster()
+    with_kernels = update_parts_ms(model, args.updates)
+    model.policy.core.kernels = False
+    with_pytorch = update_parts_ms(model, args.updates)
+    print(f"{'part of an update (ms, median)':40s} {'kernels':>10s} {'PyTorch':>10s}")
+    for name in with_kernels:
+        print(f"{name:40s} {with_kernels[name]:10.3f} {with_pytorch[name]:10.3f}")
+    listed = [name for name in with_kernels if not name.startswith(" ") and not name.startswith("whole")]
+    print(f"{'sum of the parts':40s} {np.sum([with_kernels[n] for n in listed]):10.3f}"
+          f" {np.sum([with_pytorch[n] for n in listed]):10.3f}\n")
 
     def update() -> None:
         model.train(gradient_steps=1, batch_size=model.batch_size)

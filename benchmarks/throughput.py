@@ -6,12 +6,14 @@ Training speed of ReMASTER against SB3 peers and a plain-PyTorch reference updat
 Everything runs on SequentialTargets-v0 with one torch thread. Figures from different runs or
 machines are not comparable; compare the ratios inside one run. ``--quick`` finishes within ~60 s.
 
-Measured:
+Measured (ReMASTER on the compiled CPU kernels, the default on the CPU, beside ``cpu_kernels=False``,
+PyTorch throughout, the path before the kernels):
 - training throughput (env steps per second inside ``learn``, the warm-up excluded) of ReMASTER
   (MTSRNN at the paper's settings), ReMASTER with the LSTM core, SB3 SAC (MlpPolicy, defaults) and
   sb3-contrib RecurrentPPO (MlpLstmPolicy, defaults);
 - ReMASTER's time per update (``train()`` with one gradient step, sampling included) against the
-  plain reference (``benchmarks/reference_update.py``) on the same batch shapes;
+  plain reference (``benchmarks/reference_update.py``) on the same batch shapes, and the floor: the
+  matrix products of one update alone;
 - acting time per env step (the policy step, the noise and the bookkeeping in ``_sample_action``);
 - how the update time grows with the sequence length (10, 25, 50) and the level sizes.
 """
@@ -90,10 +92,65 @@ def reference_update_ms(model: ReMASTER, sizes, repeats: int) -> float:
     return 1e3 * timed(lambda: plain_update(net, optimizers, *args, data.behaviour_log_probs), repeats)
 
 
-def act_us(n_envs: int, repeats: int) -> float:
-    model = ReMASTER("MtsrnnPolicy", make_vec_env(ENV_ID, n_envs=n_envs, seed=0), learning_starts=10**9, seed=0)
+def act_us(n_envs: int, repeats: int, cpu_kernels: bool) -> float:
+    model = ReMASTER(
+        "MtsrnnPolicy",
+        make_vec_env(ENV_ID, n_envs=n_envs, seed=0),
+        learning_starts=10**9,
+        seed=0,
+        policy_kwargs=dict(cpu_kernels=cpu_kernels),
+    )
     model.learn(total_timesteps=10 * n_envs)  # sets up _last_obs and the rollout state
     return 1e6 * timed(lambda: model._sample_action(0, None, n_envs), repeats) / n_envs
+
+
+def products_floor_ms(repeats: int, n_seq: int = 16, seq_len: int = 25, sizes=(100, 50), obs_dim: int = 12) -> float:
+    """
+    The floor of one update at the paper's sizes on this machine: only its matrix products, as
+    preallocated float32 numpy products (BLAS) in the order the kernels make them. Forward of the
+    three passes (seq_len + 1 steps, 3 * n_seq columns): per level the recurrent, bottom-up and
+    top-down products; backward (seq_len steps, 2 losses side by side): the same, transposed; the
+    weight gradients: one product per weight over the window.
+    """
+    rng = np.random.default_rng(0)
+    n1, n2 = sizes
+    f32 = np.float32
+    w = {name: rng.standard_normal(shape).astype(f32) for name, shape in
+         dict(inp=(obs_dim, n1), r1=(n1, n1), r2=(n2, n2), up=(n1, n2), down=(n2, n1)).items()}
+    cols_f, cols_b = 3 * n_seq, 2 * n_seq
+    c1, c2 = rng.standard_normal((cols_f, n1)).astype(f32), rng.standard_normal((cols_f, n2)).astype(f32)
+    g1, g2 = rng.standard_normal((cols_b, n1)).astype(f32), rng.standard_normal((cols_b, n2)).astype(f32)
+    d1, d2 = np.empty((cols_f, n1), f32), np.empty((cols_f, n2), f32)
+    e1, e2 = np.empty((cols_b, n1), f32), np.empty((cols_b, n2), f32)
+    x = rng.standard_normal(((seq_len + 1) * cols_f, obs_dim)).astype(f32)
+    xin = np.empty(((seq_len + 1) * cols_f, n1), f32)
+    hist1 = rng.standard_normal((n1, seq_len * n_seq)).astype(f32)
+    hist2 = rng.standard_normal((n2, seq_len * n_seq)).astype(f32)
+    adj1 = rng.standard_normal((2, seq_len * n_seq, n1)).astype(f32)
+    adj2 = rng.standard_normal((2, seq_len * n_seq, n2)).astype(f32)
+    out = {k: np.empty((2, *v.shape), f32) for k, v in w.items()}
+    xg = rng.standard_normal((obs_dim, seq_len * n_seq)).astype(f32)
+
+    def update() -> None:
+        np.dot(x, w["inp"], out=xin)
+        for _ in range(seq_len + 1):
+            np.dot(c1, w["r1"], out=d1)
+            np.dot(c2, w["down"], out=d1)
+            np.dot(c2, w["r2"], out=d2)
+            np.dot(c1, w["up"], out=d2)
+        for _ in range(seq_len):
+            np.dot(g2, w["r2"].T, out=e2)
+            np.dot(g2, w["up"].T, out=e1)
+            np.dot(g1, w["r1"].T, out=e1)
+            np.dot(g1, w["down"].T, out=e2)
+        for k in range(2):
+            np.dot(hist1, adj1[k], out=out["r1"][k])
+            np.dot(hist2, adj2[k], out=out["r2"][k])
+            np.dot(hist1, adj2[k], out=out["up"][k])
+            np.dot(hist2, adj1[k], out=out["down"][k])
+            np.dot(xg, adj1[k], out=out["inp"][k])
+
+    return 1e3 * timed(update, repeats)
 
 
 def machine() -> dict:
@@ -126,16 +183,20 @@ def main() -> None:
         results[key] = value
         print(f"{key:32s} {value:10.2f} {unit}", flush=True)
 
-    # Training throughput, warm-up excluded
+    # Training throughput, warm-up excluded: the compiled CPU kernels (the default on the CPU) and
+    # PyTorch throughout (cpu_kernels=False, the path before the kernels and on CUDA)
     report(
         "remaster_steps_per_s", training_throughput(ReMASTER("MtsrnnPolicy", ENV_ID, seed=0), 2560, steps), "steps/s"
     )
+    pytorch = ReMASTER("MtsrnnPolicy", ENV_ID, seed=0, policy_kwargs=dict(cpu_kernels=False))
+    report("remaster_pytorch_steps_per_s", training_throughput(pytorch, 2560, steps), "steps/s  (cpu_kernels=False)")
     lstm = ReMASTER("MtsrnnPolicy", ENV_ID, policy_kwargs=dict(rnn_type="lstm"), seed=0)
     report("lstm_steps_per_s", training_throughput(lstm, 2560, steps), "steps/s")
     report("sac_steps_per_s", training_throughput(SAC("MlpPolicy", ENV_ID, seed=0), 100, steps), "steps/s")
     ppo = RecurrentPPO("MlpLstmPolicy", ENV_ID, seed=0)
     report("recurrent_ppo_steps_per_s", training_throughput(ppo, 0, 512 if args.quick else 4096), "steps/s")
     results["remaster_over_sac"] = results["remaster_steps_per_s"] / results["sac_steps_per_s"]
+    results["remaster_pytorch_over_sac"] = results["remaster_pytorch_steps_per_s"] / results["sac_steps_per_s"]
     # 8 envs: acting is batched, and (SB3's train_freq counts VecEnv steps) one update per 16 env
     # steps instead of 2, so this changes the replay ratio; gradient_steps=8 would keep it
     vec_model = ReMASTER("MtsrnnPolicy", make_vec_env(ENV_ID, n_envs=8, seed=0), seed=0)
@@ -144,14 +205,18 @@ def main() -> None:
     # One update, against the plain reference on the same shapes
     model = filled_remaster()
     report("update_ms", update_ms(model, repeats), "ms")
+    model.policy.core.kernels = False
+    report("update_pytorch_ms", update_ms(model, repeats), "ms  (cpu_kernels=False)")
     report("reference_update_ms", reference_update_ms(model, (100, 50), repeats), "ms")
     results["update_speedup"] = results["reference_update_ms"] / results["update_ms"]
     model.policy.fast_backward = False
     report("autograd_update_ms", update_ms(model, repeats), "ms  (fast_backward=False)")
+    report("update_products_floor_ms", products_floor_ms(repeats), "ms  (the products of one update alone)")
 
     # Acting
-    report("act_us", act_us(1, 20 * repeats), "us per env step (1 env)")
-    report("act_us_8_envs", act_us(8, 5 * repeats), "us per env step (8 envs)")
+    report("act_us", act_us(1, 20 * repeats, cpu_kernels=True), "us per env step (1 env)")
+    report("act_pytorch_us", act_us(1, 20 * repeats, cpu_kernels=False), "us per env step (1 env, cpu_kernels=False)")
+    report("act_us_8_envs", act_us(8, 5 * repeats, cpu_kernels=True), "us per env step (8 envs)")
 
     # Scaling of the update
     results["update_ms_by_sequence_length"] = {}
@@ -166,8 +231,9 @@ def main() -> None:
         print(f"update_ms level_sizes={str(sizes):11s} {ms:10.2f} ms", flush=True)
 
     print(
-        f"\nReMASTER/SAC throughput {results['remaster_over_sac']:.1f}x, update {results['update_speedup']:.1f}x "
-        f"faster than the plain reference; {results['machine']}"
+        f"\nReMASTER/SAC throughput {results['remaster_over_sac']:.1f}x ({results['remaster_pytorch_over_sac']:.1f}x "
+        f"with cpu_kernels=False), update {results['update_speedup']:.1f}x faster than the plain reference; "
+        f"{results['machine']}"
     )
     if args.json:
         with open(args.json, "w") as f:

@@ -96,3 +96,99 @@ def test_sequence_gradients_leave_their_inputs_alone_and_add_up(n_losses):
             th.testing.assert_close(grads[k], grads_alone[0], rtol=1e-10, atol=1e-12)
     for g, copy in zip(output_grads, copies):
         assert th.equal(g, copy)
+
+
+# ----- the compiled CPU path (cpu_kernels) against PyTorch ------------------------------------------
+def paired_policies(policy_kwargs, dtype=th.float64):
+    """The same policy (same weights) twice: PyTorch throughout, and the compiled kernels."""
+    torch_policy = make_policy({**policy_kwargs, "cpu_kernels": False}).to(dtype)
+    kernel_policy = make_policy({**policy_kwargs, "cpu_kernels": True}).to(dtype)
+    kernel_policy.load_state_dict(torch_policy.state_dict())
+    return torch_policy, kernel_policy
+
+
+@pytest.mark.parametrize(
+    "policy_kwargs",
+    [
+        dict(),
+        dict(level_sizes=(7,), timescales=(3.0,)),
+        dict(level_sizes=(9, 6, 4), timescales=(1.0, 4.0, 16.0), noise_std=(0.3, 0.0, 0.1)),
+    ],
+)
+def test_kernels_give_pytorchs_replay_and_gradients_in_float64(policy_kwargs):
+    th.manual_seed(4)
+    torch_policy, kernel_policy = paired_policies(policy_kwargs)
+    seq_len, n_seq = 6, 5
+    obs = th.randn(seq_len, n_seq, 12, dtype=th.float64)
+    next_obs = th.randn(seq_len, n_seq, 12, dtype=th.float64)
+    state = tuple(th.randn(n_seq, size, dtype=th.float64) * 0.5 for size in torch_policy.state_sizes)
+    noise = [th.randn(seq_len + 1, 3 * n_seq, size, dtype=th.float64) for size in torch_policy.core.level_sizes]
+    replays = [p.replay(obs, next_obs, state, noise, with_training_pass=True) for p in (torch_policy, kernel_policy)]
+    for a, b in zip(replays[0][:3], replays[1][:3]):
+        th.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    value_weights = th.randn(torch_policy.core.n_levels, seq_len, n_seq, dtype=th.float64)
+
+    def losses(values, means):
+        return (values * value_weights).pow(2).sum(), means.pow(2).sum()
+
+    results = [
+        p.loss_gradients(obs, state, losses, level_outputs=r.training_outputs)
+        for p, r in zip((torch_policy, kernel_policy), replays)
+    ]
+    for k in range(2):
+        for g_torch, g_kernel in zip(results[0][1][k], results[1][1][k]):
+            th.testing.assert_close(g_kernel, g_torch, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("dtype, rtol", [(th.float64, 1e-9), (th.float32, 2e-4)])
+def test_kernels_give_pytorchs_update(dtype, rtol):
+    """Whole updates (targets, both losses, both optimisers) on the same batches and noise draws."""
+    models = []
+    for kernels in (False, True):
+        model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=50, buffer_size=2000, batch_size=4,
+                         seed=0, policy_kwargs=dict(cpu_kernels=kernels, level_sizes=(20, 10)))
+        model.learn(total_timesteps=120)
+        model.policy.to(dtype)
+        models.append(model)
+    models[1].policy.load_state_dict(models[0].policy.state_dict())
+    flat = th.nn.utils.parameters_to_vector
+    for step in range(3):
+        np.random.seed(step)
+        data = models[0].replay_buffer.sample(4)
+        data = data._replace(**{name: getattr(data, name).to(dtype) for name in ("observations", "actions",
+                                "next_observations", "dones", "rewards", "mask", "behaviour_log_probs")},
+                             initial_states=tuple(s.to(dtype) for s in data.initial_states))
+        for model in models:
+            th.manual_seed(10 + step)  # the same neuronal noise draws in both
+            model.gradient_step(data)
+        th.testing.assert_close(flat(models[1].policy.parameters()), flat(models[0].policy.parameters()),
+                                rtol=rtol, atol=rtol * 1e-2)
+
+
+def test_kernels_follow_every_change_of_the_weights():
+    """The parameters are views of the kernels' flat vector: in-place changes (optimisers, loading,
+    Polyak) reach the kernels; a move of their storage (.double(), a copy) rebuilds it."""
+    torch_policy, kernel_policy = paired_policies(dict(level_sizes=(8, 4)), dtype=th.float32)
+    x = th.randn(3, 2, 12)
+    state = kernel_policy.initial_state(2)
+
+    def outputs(policy):
+        with th.no_grad():
+            return policy.core(x, state, deterministic=True)[0][0]
+
+    th.testing.assert_close(outputs(kernel_policy), outputs(torch_policy))
+    with th.no_grad():
+        for p in torch_policy.parameters():
+            p.add_(0.1 * th.randn_like(p))
+    kernel_policy.load_state_dict(torch_policy.state_dict())
+    th.testing.assert_close(outputs(kernel_policy), outputs(torch_policy))
+    kernel_policy.double()
+    torch_policy.double()
+    x = x.double()
+    state = tuple(s.double() for s in state)
+    th.testing.assert_close(outputs(kernel_policy), outputs(torch_policy), rtol=1e-12, atol=1e-12)
+
+
+def test_cpu_kernels_argument_is_checked():
+    with pytest.raises(ValueError, match="cpu_kernels"):
+        make_policy(dict(cpu_kernels="yes"))

@@ -18,6 +18,7 @@ and the algorithm never depend on which one is used:
 import math
 from collections.abc import Mapping, Sequence
 
+import numpy as np
 import torch as th
 from torch import nn
 
@@ -111,6 +112,11 @@ class MTSRNN(RecurrentCore):
     """
 
     has_sequence_gradients = True
+    #: Run the no-grad passes over windows (the replay passes) and ``sequence_gradients`` through
+    #: the compiled CPU kernels of ``sb3_remaster.common.kernels``: None (default) on a CPU device,
+    #: True always (an error off the CPU), False never (PyTorch throughout, the reference; CUDA).
+    #: The policy sets it (``cpu_kernels``).
+    kernels: bool | None = None
 
     def __init__(
         self,
@@ -196,6 +202,10 @@ class MTSRNN(RecurrentCore):
             computed, each tensor (batch, size_l) or (size_l,): the paper's clamping analysis.
         :return: Every level's output c, each (seq_len, batch, size_l), and the final state.
         """
+        # Windows go through the kernels; one step (acting) stays here: for a single step the glue
+        # around the kernel costs more than the PyTorch step (benchmarks/throughput.py)
+        if clamp is None and x.shape[0] > 1 and not th.is_grad_enabled() and self._kernels_for(x):
+            return self._forward_with_kernels(x, state, deterministic, noise)
         seq_len, batch_size = x.shape[:2]
         n_levels = self.n_levels
         c = list(state[0::2])
@@ -263,6 +273,8 @@ class MTSRNN(RecurrentCore):
         :return: The gradients of the K losses, (K, *param.shape), for each parameter of
             ``self.parameters()`` in that order.
         """
+        if self._kernels_for(x):
+            return self._sequence_gradients_with_kernels(x, state, outputs, output_grads)
         seq_len, batch_size = x.shape[:2]
         n_losses = output_grads[0].shape[0]
         n_levels = self.n_levels
@@ -323,6 +335,114 @@ class MTSRNN(RecurrentCore):
             if l == 0:
                 grads["input_weight"] = th.matmul(flat(x).t(), grad_drive)
         return [grads[name] for name, _ in self.named_parameters()]
+
+
+    # ----- the compiled CPU path --------------------------------------------------------------------
+    def _kernels_for(self, x: th.Tensor) -> bool:
+        if self.kernels is None:
+            return x.device.type == "cpu"
+        if self.kernels and x.device.type != "cpu":
+            raise ValueError(f"cpu_kernels=True runs on the CPU only, got a tensor on {x.device}")
+        return bool(self.kernels)
+
+    def _kernel_theta(self) -> np.ndarray:
+        """
+        The kernels' packed parameter vector (``kernels.MTSRNNLayout``), as a numpy view of one flat
+        tensor that the parameters themselves are views of: the optimisers, ``load_state_dict`` and
+        Polyak updates change it in place, so it never needs packing. Rebuilt (and the parameters
+        re-pointed into it) when a parameter's storage moved (``.double()``, ``.to()``, a copy).
+        """
+        from sb3_remaster.common.kernels import MTSRNNLayout
+
+        layout = getattr(self, "_kernel_layout", None)
+        if layout is None:
+            layout = self._kernel_layout = MTSRNNLayout.from_core(self)
+            self._kernel_leaks = np.array(self._leaks, dtype=np.float64)
+            self._kernel_params = list(self.parameters())  # walking the ParameterLists each call is slow
+        pointers = [p.data_ptr() for p in self._kernel_params]
+        if pointers != getattr(self, "_kernel_pointers", None):
+            params = dict(self.named_parameters())
+            first = self.input_weight
+            # A normal tensor even when first called while acting (under inference_mode): it becomes
+            # the parameters' storage, which autograd must be able to use
+            with th.inference_mode(False), th.no_grad():
+                flat = th.empty(layout.n_params, dtype=first.dtype, device=first.device)
+                for name, (offset, shape) in layout.slices.items():
+                    view = flat[offset : offset + math.prod(shape)].view(shape)
+                    view.copy_(params[name])
+                    params[name].data = view
+            self._kernel_flat = flat
+            self._kernel_pointers = [p.data_ptr() for p in self._kernel_params]
+        return self._kernel_flat.numpy()
+
+    def _pack_levels(self, per_level: Sequence[th.Tensor | None], lead: tuple[int, ...], dtype: th.dtype) -> np.ndarray:
+        """Per-level tensors (*lead, n_l) packed level after level, the kernels' layout (None: unread)."""
+        parts = [
+            th.empty(math.prod(lead) * size, dtype=dtype) if t is None else t.reshape(-1)
+            for t, size in zip(per_level, self.level_sizes)
+        ]
+        return th.cat(parts).to(dtype).numpy()
+
+    def _unpack_levels(self, flat: np.ndarray, lead: tuple[int, ...]) -> list[th.Tensor]:
+        """The inverse of ``_pack_levels``: per-level views (*lead, n_l)."""
+        count = math.prod(lead)
+        parts = th.from_numpy(flat).split([count * size for size in self.level_sizes])
+        return [part.view(*lead, size) for part, size in zip(parts, self.level_sizes)]
+
+    def _forward_with_kernels(
+        self, x: th.Tensor, state: RNNState, deterministic: bool, noise: Sequence[th.Tensor | None] | None
+    ) -> tuple[tuple[th.Tensor, ...], RNNState]:
+        from sb3_remaster.common.kernels import mtsrnn_forward_kernel
+
+        theta = self._kernel_theta()
+        layout, dtype = self._kernel_layout, self._kernel_flat.dtype
+        seq_len, batch_size = x.shape[:2]
+        x_np = x.detach().to(dtype).contiguous().numpy()
+        c0 = self._pack_levels(state[0::2], (batch_size,), dtype)
+        u0 = self._pack_levels(state[1::2], (batch_size,), dtype)
+        # The noise drawn as the PyTorch path draws it (the same generator, in the same order)
+        draws: list[th.Tensor | None] = [None] * self.n_levels
+        scales = np.zeros(self.n_levels)
+        for level, std in enumerate(self.noise_std):
+            std = 0.0 if deterministic else std * self.noise_multiplier
+            if std == 0.0 or (noise is not None and noise[level] is None):
+                continue
+            draws[level] = th.randn(seq_len, batch_size, self.level_sizes[level]) if noise is None else noise[level]
+            scales[level] = std
+        packed_noise = self._pack_levels(draws, (seq_len, batch_size), dtype) if scales.any() else theta[:0]
+        out_c = np.empty(seq_len * batch_size * layout.state_size, theta.dtype)
+        out_u = np.empty(batch_size * layout.state_size, theta.dtype)
+        mtsrnn_forward_kernel(
+            x_np, c0, u0, theta, layout.dims, self._kernel_leaks, packed_noise, scales, out_c, out_u, theta[:0], 0, 0, 0
+        )
+        outputs = self._unpack_levels(out_c, (seq_len, batch_size))
+        final_u = self._unpack_levels(out_u, (batch_size,))
+        new_state = tuple(tensor for level in range(self.n_levels) for tensor in (outputs[level][-1], final_u[level]))
+        return tuple(outputs), new_state
+
+    def _sequence_gradients_with_kernels(
+        self, x: th.Tensor, state: RNNState, outputs: Sequence[th.Tensor], output_grads: Sequence[th.Tensor]
+    ) -> list[th.Tensor]:
+        from sb3_remaster.common.kernels import mtsrnn_backward_kernel, mtsrnn_window_store
+
+        theta = self._kernel_theta()
+        layout, dtype = self._kernel_layout, self._kernel_flat.dtype
+        seq_len, batch_size = x.shape[:2]
+        n_losses = output_grads[0].shape[0]
+        store = np.empty(layout.store_size(seq_len, batch_size), theta.dtype)
+        mtsrnn_window_store(
+            x.detach().to(dtype).contiguous().numpy(),
+            self._pack_levels(state[0::2], (batch_size,), dtype),
+            self._pack_levels(outputs, (seq_len, batch_size), dtype),
+            layout.dims,
+            store,
+        )
+        # (K, T * B * N): each loss's row packed level after level
+        packed_grads = th.cat([g.reshape(n_losses, -1) for g in output_grads], dim=1).to(dtype).numpy()
+        grads = np.empty((n_losses, layout.n_params), theta.dtype)
+        mtsrnn_backward_kernel(store, packed_grads, theta, layout.dims, self._kernel_leaks, grads, seq_len, batch_size)
+        by_name = layout.unpack(grads)
+        return [th.from_numpy(by_name[name]) for name, _ in self.named_parameters()]
 
 
 class LSTMCore(RecurrentCore):

@@ -46,6 +46,11 @@ class ReMASTERPolicy(BasePolicy):
     :param fast_backward: Differentiate the recurrence by hand in updates where the core can
         (``RecurrentCore.has_sequence_gradients``: the MTSRNN; same gradients as autograd, several
         times faster); False uses autograd, the reference.
+    :param cpu_kernels: Run the MTSRNN's no-grad passes over windows (the replay passes) and its
+        hand-written backward through compiled CPU kernels (numba, ``sb3_remaster.common.kernels``;
+        compiled on first use and cached on disk): None (default) whenever the policy is on the
+        CPU, True always (an error off the CPU), False never (PyTorch throughout: the reference,
+        and the path on CUDA). Acting (one step) and the LSTM run in PyTorch.
     :param normalize_images: Unused (observations are vectors); kept for SB3's ``BasePolicy.load``.
     """
 
@@ -63,6 +68,7 @@ class ReMASTERPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = RMSpropTF,
         optimizer_kwargs: dict[str, Any] | None = None,
         fast_backward: bool = True,
+        cpu_kernels: bool | None = None,
         normalize_images: bool = True,
     ) -> None:
         if not isinstance(observation_space, spaces.Box):
@@ -87,6 +93,9 @@ class ReMASTERPolicy(BasePolicy):
         self.noise_std = noise_std
         self.lr_schedule = lr_schedule
         self.fast_backward = fast_backward
+        if cpu_kernels not in (None, True, False):
+            raise ValueError(f"cpu_kernels must be None (on the CPU), True or False, got {cpu_kernels!r}")
+        self.cpu_kernels = cpu_kernels
         #: Std of the Gaussian exploration in stochastic ``predict``; the algorithm keeps it on schedule.
         self.action_std = 0.0
         self._build(lr_schedule)
@@ -111,6 +120,8 @@ class ReMASTERPolicy(BasePolicy):
             if self.noise_std not in (None, 0, 0.0, (0.0,), [0.0]):
                 raise ValueError(f"rnn_type='lstm' has no neuronal noise: noise_std must be 0, got {self.noise_std}")
             self.core = LSTMCore(input_dim, hidden_size=sizes[0], timescale=taus[0])
+        if isinstance(self.core, MTSRNN):
+            self.core.kernels = self.cpu_kernels
         self.value_heads = nn.ModuleList(nn.Linear(size, 1) for size in self.core.level_sizes)
         self.action_head = nn.Linear(self.core.level_sizes[0], action_dim)
         with th.no_grad():
@@ -133,6 +144,7 @@ class ReMASTERPolicy(BasePolicy):
             timescales=self.timescales,
             noise_std=self.noise_std,
             fast_backward=self.fast_backward,
+            cpu_kernels=self.cpu_kernels,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
         )

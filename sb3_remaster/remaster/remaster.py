@@ -535,8 +535,9 @@ class ReMASTER(OffPolicyAlgorithm):
         record("train/neuronal_noise", self.neuronal_noise_multiplier)
         outside, total = self._out_of_bounds
         if total:
-            # Since the previous train() (one rollout of train_freq steps, the warm-up after a restart)
-            record("rollout/actions_out_of_bounds", outside / total)
+            # The share over the steps since the previous train(), averaged by the logger over the
+            # train() calls until its next dump
+            self.logger.record_mean("rollout/actions_out_of_bounds", outside / total)
             self._out_of_bounds[:] = 0
 
     def compute_targets(
