@@ -33,7 +33,7 @@ from pathlib import Path
 
 from sb3_remaster.analysis import consistency
 from sb3_remaster.analysis.commands import AnalysisError
-from sb3_remaster.experiments import plot_results
+from sb3_remaster.experiments import plot_results, reliability
 from sb3_remaster.experiments import reporting as report
 from sb3_remaster.experiments.plotting import plot_training_diagnostics
 
@@ -100,6 +100,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"no clamping: {error}", file=sys.stderr)
 
     text = report.build_page(page, report.git_commit(REPO))
+    # The reliability study (issue 16), with the diagnostics of the rerun of seed 4's collapse
+    rerun = REPO / "results" / "reliability" / "diagnostics_rerun" / "remaster" / "seed_4"
+    text += "\n" + "\n".join(
+        reliability.page_section(
+            REPO / "results" / "reliability",
+            results,
+            figure=out / "collapse_diagnostics.png",
+            figure_link="results/collapse_diagnostics.png",
+            diagnosed={"ReMASTER seed 4 (a rerun with the diagnostics, identical to the original run)": rerun}
+            if rerun.exists() else None,
+        )
+    )
     discussion = Path(args.discussion)
     if discussion.exists():
         text += "\n" + discussion.read_text()

@@ -102,3 +102,23 @@ def test_collapse_timeline_bins_the_logged_diagnostics_around_each_collapse(tmp_
     assert by_bin["0..150"] == pytest.approx(0.9)
     plot_collapse_diagnostics({"run": run_dir}, tmp_path / "fig.png", tags=["train/mean_saturation_dim_0"])
     assert (tmp_path / "fig.png").stat().st_size > 1000
+
+
+def test_page_section_lists_every_seed_and_tests_each_arm(tmp_path):
+    from sb3_remaster.experiments.reliability import page_section
+
+    def write_run(path, success):
+        path.mkdir(parents=True)
+        lines = ["phase,success,timesteps"] + [f"1,{s},{10 * (i + 1)}" for i, s in enumerate(success)]
+        (path / "episodes.csv").write_text("\n".join(lines) + "\n")
+
+    for seed in range(3):  # baseline: every seed collapses
+        write_run(tmp_path / "protocol/remaster" / f"seed_{seed}", [1] * 500 + [0] * 11_500)
+    for seed in range(3):  # an arm without collapses, and one seed still running (not counted)
+        write_run(tmp_path / "results/reliability/target_network/remaster" / f"seed_{seed}", [1] * 12_000)
+    write_run(tmp_path / "results/reliability/target_network/remaster/seed_3", [1] * 500 + [0] * 400)
+    text = "\n".join(page_section(tmp_path / "results/reliability", tmp_path / "protocol"))
+    assert "| baseline | 3 / 3 | - |" in text
+    assert f"| target_network | 0 / 3 | {fisher_exact(0, 3, 3, 0):.3g} |" in text
+    assert text.count("| target_network | ") == 5  # four seeds and the count
+    assert (tmp_path / "results/reliability/summary.csv").exists()

@@ -42,6 +42,9 @@ PROTOCOL_ROOT = Path("results/protocol")
 #: Phase 1 at the paper's settings: the only phase every arm runs.
 PHASE1 = make_protocol(episodes=[12_000], sequences=["RGB"], decay_episodes=[3000.0])
 
+#: An arm other than the baseline is stopped once this many of its seeds have collapsed (issue 16)
+STOP_AFTER_COLLAPSED_SEEDS = 2
+
 SUMMARY_COLUMNS = ("arm", "seed", "episodes", "final_success", "collapses", "first_collapse_episode")
 
 
@@ -295,12 +298,102 @@ def plot_collapse_diagnostics(
     plt.close(fig)
 
 
+# ----- the results page --------------------------------------------------------------------------
+def arm_counts(rows: Sequence[Mapping[str, Any]], finished_only: bool = True) -> dict[str, tuple[int, int]]:
+    """Per arm: (seeds that collapsed, seeds in all), from ``summarize``'s rows; by default of the
+    seeds that finished phase 1 only."""
+    counts: dict[str, tuple[int, int]] = {}
+    for row in rows:
+        if finished_only and row["final_success"] == "":
+            continue
+        collapsed, total = counts.get(row["arm"], (0, 0))
+        counts[row["arm"]] = (collapsed + int(int(row["collapses"]) > 0), total + 1)
+    return counts
+
+
+def page_section(
+    root: Path = RELIABILITY_ROOT,
+    protocol_root: Path = PROTOCOL_ROOT,
+    figure: Path | None = None,
+    figure_link: str | None = None,
+    diagnosed: Mapping[str, Path] | None = None,
+) -> list[str]:
+    """
+    The reliability study's section of ``docs/results.md``: every seed of every arm, the collapse
+    counts with a Fisher exact test against the baseline, and the update diagnostics around the
+    collapses of ``diagnosed`` runs (label -> run directory; their figure written to ``figure``).
+    """
+    rows = summarize(root, protocol_root)
+    write_summary(rows, root / "summary.csv")
+
+    def shown_path(path: Path) -> str:  # relative to the repository (root is results/reliability)
+        try:
+            return str(Path(path).resolve().relative_to(Path(root).resolve().parents[1]))
+        except ValueError:
+            return str(path)
+
+    lines = ["## Why agents collapse: the reliability study (in progress)", ""]
+    lines += [
+        "Phase 1 at the paper's settings with one change per arm (`python -m sb3_remaster.experiments.reliability "
+        "arms`); a collapse: the 100-episode success falls from >= 0.75 to < 0.25 within 150 episodes. Every seed "
+        "(final success over the last 1,000 episodes, empty while a run is unfinished; "
+        f"`{shown_path(root / 'summary.csv')}`):",
+        "",
+        "| arm | seed | episodes | final success | collapses | first collapse (episode) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        first = row["first_collapse_episode"]
+        cells = [row["arm"], row["seed"], row["episodes"], row["final_success"] or "-", row["collapses"]]
+        lines.append("| " + " | ".join(str(cell) for cell in cells) + f" | {'-' if first == '' else first} |")
+    counts = arm_counts(rows)
+    base = counts.get("baseline", (0, 0))
+    lines += ["", "Of the seeds that finished phase 1:", ""]
+    lines += ["| arm | seeds collapsed / seeds | Fisher exact p against the baseline (two-sided) |"]
+    lines += ["|---|---|---|"]
+    for arm, (collapsed, total) in counts.items():
+        test = fisher_exact(collapsed, total - collapsed, base[0], base[1] - base[0])
+        lines.append(f"| {arm} | {collapsed} / {total} | {'-' if arm == 'baseline' else f'{test:.3g}'} |")
+    lines += [
+        "",
+        "Seeds run on different code paths are not paired trajectories: seeds 0-4 of the baseline ran before the "
+        "compiled kernels (PyTorch float32), later runs use the kernels (float32, other rounding); the dynamics "
+        "are chaotic, so each seed is an independent draw either way.",
+    ]
+    for label, run_dir in (diagnosed or {}).items():
+        timeline = collapse_timeline(run_dir)
+        if not timeline:
+            continue
+        shown = [tag for tag in DIAGNOSTIC_TAGS if tag != "rollout/actions_out_of_bounds"]
+        lines += [
+            "",
+            f"Update diagnostics around the collapses of {label} (`{shown_path(run_dir)}`; means of the TensorBoard "
+            "dumps, one "
+            "every 10 episodes, each the last update before it; episodes from the collapse's start, the last "
+            "100-episode window at >= 0.75 success):",
+            "",
+            "| collapse start | episodes | " + " | ".join(tag.split("/")[1] for tag in shown) + " |",
+            "|---|---|" + "---|" * len(shown),
+        ]
+        for row in timeline:
+            lines.append(f"| {row['start']} | {row['bin']} | " + " | ".join(f"{row[tag]:.3g}" for tag in shown) + " |")
+    if diagnosed and figure is not None:
+        plot_collapse_diagnostics(diagnosed, figure)
+        lines += ["", f"![diagnostics around a collapse]({figure_link or figure})"]
+    return lines + [""]
+
+
 # ----- command line --------------------------------------------------------------------------------
 def _run(args: argparse.Namespace) -> None:
     from sb3_remaster.experiments.runner import run_experiment
 
     arm = get_arm(args.arm)
     for seed in parse_seeds(args.seeds):
+        rows = [row for row in summarize(Path(args.root), Path(args.protocol_root)) if row["arm"] == arm.name]
+        collapsed = arm_counts(rows, finished_only=False).get(arm.name, (0, 0))[0]
+        if arm.name != "baseline" and collapsed >= STOP_AFTER_COLLAPSED_SEEDS:  # the baseline runs every seed
+            print(f"{arm.name}: stopped, {collapsed} of its seeds collapsed (the study stops an arm at 2)")
+            break
         result = run_experiment(
             "remaster",
             seed,
@@ -334,7 +427,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     summary = commands.add_parser("summary", help="write ROOT/summary.csv and print it")
     for sub in (run, summary):
         sub.add_argument("--root", default=str(RELIABILITY_ROOT), help="the study's results (default %(default)s)")
-    summary.add_argument("--protocol-root", default=str(PROTOCOL_ROOT), help="baseline seeds of the reproduction")
+        sub.add_argument("--protocol-root", default=str(PROTOCOL_ROOT), help="baseline seeds of the reproduction")
     args = parser.parse_args(argv)
     if args.command == "arms":
         for arm in ARMS.values():
