@@ -192,3 +192,92 @@ def test_kernels_follow_every_change_of_the_weights():
 def test_cpu_kernels_argument_is_checked():
     with pytest.raises(ValueError, match="cpu_kernels"):
         make_policy(dict(cpu_kernels="yes"))
+
+
+# ----- acting (one step) through the step kernel ------------------------------------------------------
+@pytest.mark.parametrize(
+    "policy_kwargs",
+    [
+        dict(),
+        dict(level_sizes=(7,), timescales=(3.0,)),
+        dict(level_sizes=(9, 6, 4), timescales=(1.0, 4.0, 16.0), noise_std=(0.3, 0.0, 0.1)),
+    ],
+)
+@pytest.mark.parametrize("n_envs", [1, 3])
+@pytest.mark.parametrize("noise", [True, False])
+def test_acting_with_the_step_kernel_gives_pytorchs_step(policy_kwargs, n_envs, noise):
+    """``act`` on the kernels (one compiled step with the action head) against PyTorch's step: the same
+    means and new state, the same draws from torch's generator, and the caller's states untouched."""
+    torch_policy, kernel_policy = paired_policies(policy_kwargs, dtype=th.float32)
+    policies = (torch_policy, kernel_policy)
+    for policy in policies:
+        policy.core.noise_multiplier = 0.7 if noise else 0.0
+    th.manual_seed(6)
+    rng = np.random.default_rng(6)
+    first = tuple(th.randn(n_envs, size) * 0.5 for size in torch_policy.state_sizes)  # nonzero: resets show
+    states = [first, first]
+    returned = []  # every state returned so far, with a copy, to check that later calls leave it alone
+    for step in range(6):
+        obs = rng.standard_normal((n_envs, 12)).astype(np.float32)
+        starts = (np.arange(n_envs) + step) % 3 == 0  # mixed: some envs start an episode, some not
+        results = []
+        for policy, state in zip(policies, states):
+            before = [tensor.clone() for tensor in state]
+            th.manual_seed(100 + step)
+            means, new_state = policy.act(obs, state, starts)
+            results.append((means, new_state, th.random.get_rng_state()))
+            for tensor, copy in zip(state, before):
+                assert th.equal(tensor, copy)
+            returned.append((new_state, [tensor.clone() for tensor in new_state]))
+        (torch_means, torch_state, torch_rng), (kernel_means, kernel_state, kernel_rng) = results
+        assert kernel_means.dtype == np.float64 and kernel_means.shape == (n_envs, 2)
+        np.testing.assert_allclose(kernel_means, torch_means, rtol=0, atol=1e-5)
+        assert [t.shape for t in kernel_state] == [t.shape for t in torch_state]
+        for kernel_tensor, torch_tensor in zip(kernel_state, torch_state):
+            th.testing.assert_close(kernel_tensor, torch_tensor, rtol=0, atol=1e-5)
+        assert th.equal(kernel_rng, torch_rng)  # the same number of draws from torch's generator
+        states = [torch_state, kernel_state]
+    for state, copy in returned:
+        for tensor, tensor_copy in zip(state, copy):
+            assert th.equal(tensor, tensor_copy)
+    assert "_kernel_step_cache" in kernel_policy.core.__dict__  # the kernel path ran, ...
+    assert "_kernel_step_cache" not in torch_policy.core.__dict__  # ... and only there
+
+
+def test_acting_with_the_step_kernel_follows_the_weights():
+    """Updates in place reach the step kernel; a move of the parameters' storage is picked up."""
+    torch_policy, kernel_policy = paired_policies(dict(level_sizes=(8, 4)), dtype=th.float32)
+    obs = np.random.default_rng(0).standard_normal((2, 12)).astype(np.float32)
+    starts = np.array([True, False])
+
+    def acted(policy):
+        policy.core.noise_multiplier = 0.0
+        return policy.act(obs, policy.initial_state(2), starts)[0]
+
+    np.testing.assert_allclose(acted(kernel_policy), acted(torch_policy), atol=1e-5)
+    with th.no_grad():
+        for p in torch_policy.parameters():
+            p.add_(0.3 * th.randn_like(p))
+    kernel_policy.load_state_dict(torch_policy.state_dict())
+    np.testing.assert_allclose(acted(kernel_policy), acted(torch_policy), atol=1e-5)
+    kernel_policy.action_head.weight.data = kernel_policy.action_head.weight.data.clone() * 2.0
+    torch_policy.action_head.weight.data *= 2.0
+    np.testing.assert_allclose(acted(kernel_policy), acted(torch_policy), atol=1e-5)
+
+
+def test_runs_acting_on_the_step_kernel_are_deterministic():
+    """Two runs with the same seed (acting on the step kernel, updates on the kernels) fill the same buffer."""
+    buffers = []
+    for _ in range(2):
+        model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=100, buffer_size=1000, batch_size=4,
+                         seed=1, policy_kwargs=dict(level_sizes=(20, 10)))
+        model.learn(total_timesteps=300)
+        assert "_kernel_step_cache" in model.policy.core.__dict__
+        buffers.append(model.replay_buffer)
+    first, second = buffers
+    assert first.pos == second.pos == 300
+    for name in ("observations", "actions", "rewards", "dones", "episode_starts", "behaviour_log_probs"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(second, name), err_msg=name)
+    for a, b in zip(first.rnn_states, second.rnn_states):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(first.rnn_states[0][:300]).sum() > 0

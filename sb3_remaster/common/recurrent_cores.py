@@ -24,6 +24,22 @@ from torch import nn
 
 from sb3_remaster.common.type_aliases import RNNState
 
+_blas_threads: int | None = None
+
+
+def _match_blas_threads() -> None:
+    """The kernels' BLAS (scipy's OpenBLAS, through numba) with torch's thread count: by default it
+    starts one thread per core, which, beside a second run or a one-thread torch, spins against
+    the other work (measured: a phase-1 run at a fraction of its speed)."""
+    global _blas_threads
+    threads = th.get_num_threads()
+    if threads != _blas_threads:
+        import scipy.linalg.cython_blas  # noqa: F401  (loads the BLAS the kernels call, so that the limit reaches it)
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=threads, user_api="blas")
+        _blas_threads = threads
+
 
 class RecurrentCore(nn.Module):
     """Base class of the recurrent cores: holds the shared interface and the zero initial state."""
@@ -112,8 +128,9 @@ class MTSRNN(RecurrentCore):
     """
 
     has_sequence_gradients = True
-    #: Run the no-grad passes over windows (the replay passes) and ``sequence_gradients`` through
-    #: the compiled CPU kernels of ``sb3_remaster.common.kernels``: None (default) on a CPU device,
+    #: Run the no-grad passes over windows (the replay passes), ``sequence_gradients`` and the acting
+    #: step (``step_with_kernels``) through the compiled CPU kernels of ``sb3_remaster.common.kernels``:
+    #: None (default) on a CPU device,
     #: True always (an error off the CPU), False never (PyTorch throughout, the reference; CUDA).
     #: The policy sets it (``cpu_kernels``).
     kernels: bool | None = None
@@ -202,8 +219,8 @@ class MTSRNN(RecurrentCore):
             computed, each tensor (batch, size_l) or (size_l,): the paper's clamping analysis.
         :return: Every level's output c, each (seq_len, batch, size_l), and the final state.
         """
-        # Windows go through the kernels; one step (acting) stays here: for a single step the glue
-        # around the kernel costs more than the PyTorch step (benchmarks/throughput.py)
+        # Windows go through the kernels; a single step here stays in PyTorch (the glue around the
+        # window kernel costs more than the step): acting has its own kernel (step_with_kernels)
         if clamp is None and x.shape[0] > 1 and not th.is_grad_enabled() and self._kernels_for(x):
             return self._forward_with_kernels(x, state, deterministic, noise)
         seq_len, batch_size = x.shape[:2]
@@ -354,6 +371,7 @@ class MTSRNN(RecurrentCore):
         """
         from sb3_remaster.common.kernels import MTSRNNLayout
 
+        _match_blas_threads()
         layout = getattr(self, "_kernel_layout", None)
         if layout is None:
             layout = self._kernel_layout = MTSRNNLayout.from_core(self)
@@ -443,6 +461,109 @@ class MTSRNN(RecurrentCore):
         mtsrnn_backward_kernel(store, packed_grads, theta, layout.dims, self._kernel_leaks, grads, seq_len, batch_size)
         by_name = layout.unpack(grads)
         return [th.from_numpy(by_name[name]) for name, _ in self.named_parameters()]
+
+    def step_with_kernels(
+        self,
+        x: np.ndarray,
+        state: RNNState,
+        episode_starts: np.ndarray | None,
+        head_weight: th.Tensor,
+        head_bias: th.Tensor,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, RNNState]:
+        """
+        Acting: one step of ``forward`` for a batch of envs and an action head on level 1's output,
+        ``tanh(c_1 @ head_weight.T + head_bias)``, in one call of ``kernels.mtsrnn_step_kernel``. The
+        neuronal noise is drawn as ``forward`` draws it (torch's generator, ``th.randn(1, batch,
+        size_l)`` level after level for the levels with noise), so both paths use the same stream.
+
+        :param x: Observations (batch, input_dim), numpy.
+        :param state: ``(c_1, u_1, ..., c_L, u_L)``, each (batch, size_l) on the CPU; left unchanged.
+        :param episode_starts: (batch,) bool, True where the state is zeroed before the step; None: none.
+        :param head_weight: (A, size_1), ``nn.Linear`` layout. :param head_bias: (A,).
+        :param deterministic: Switch the neuronal noise off.
+        :return: The action means (batch, A), numpy in the parameters' dtype, and the new state:
+            views of one array allocated by this call (never reused by a later one).
+        """
+        theta = self._kernel_theta()
+        batch_size = x.shape[0]
+        cache = self.__dict__.get("_kernel_step_cache")
+        if cache is None:  # the import here: one per step would cost ~1 us
+            from sb3_remaster.common.kernels import mtsrnn_step_kernel
+
+            cache = self._kernel_step_cache = {"kernel": mtsrnn_step_kernel}
+        key = (batch_size, theta.dtype)
+        buffers = cache.get(key)
+        if buffers is None:
+            buffers = cache[key] = self._kernel_step_buffers(batch_size, self._kernel_flat.dtype)
+        slices, total, noise, noise_views, no_starts = buffers
+        multiplier = 0.0 if deterministic else self.noise_multiplier
+        last_multiplier, scales = cache.get("scales", (None, None))
+        if multiplier != last_multiplier:  # the multiplier changes once per episode
+            scales = np.array([std * multiplier for std in self.noise_std])
+            cache["scales"] = (multiplier, scales)
+        # The noise first, as forward draws it before the step
+        packed_noise = theta[:0]
+        for level, std in enumerate(self.noise_std):
+            if std * multiplier != 0.0:
+                th.randn(1, batch_size, self.level_sizes[level], out=noise_views[level])
+                packed_noise = noise.numpy()
+        # The new state: the old one copied into a fresh array (c_1 ... c_L, then u_1 ... u_L), which the
+        # kernel zeroes at the episode starts and steps in place. One copy when the state is the one the
+        # last call returned (acting's case), whose tensors are views of one such array
+        last_key, last_state, last_array = cache.get("last", (None, None, None))
+        if last_state is state and last_key == key:
+            new = last_array.copy()
+        else:
+            new = np.empty(2 * total, theta.dtype)
+            for (start, stop, _), tensor in zip(slices, state):
+                new[start:stop] = tensor.numpy().reshape(-1)
+        # numpy views of the head's parameters (updated in place), refreshed when their storage moves; the
+        # views keep the old storage alive, so a new one cannot reuse its address
+        pointers = (head_weight.data_ptr(), head_bias.data_ptr())
+        head = cache.get("head")
+        if head is None or head[0] is not head_weight or head[1] is not head_bias or head[2] != pointers:
+            arrays = (head_weight.detach().numpy(), head_bias.detach().numpy())
+            head = cache["head"] = (head_weight, head_bias, pointers, *arrays)
+        means = np.empty((batch_size, head_weight.shape[0]), theta.dtype)
+        cache["kernel"](
+            np.ascontiguousarray(x.reshape(batch_size, -1), dtype=theta.dtype),
+            no_starts if episode_starts is None else np.ascontiguousarray(episode_starts, dtype=np.bool_),
+            new[:total],
+            new[total:],
+            theta,
+            self._kernel_layout.dims,
+            self._kernel_leaks,
+            packed_noise,
+            scales,
+            head[3],
+            head[4],
+            means,
+        )
+        new_state = tuple(th.from_numpy(new[start:stop].reshape(batch_size, size)) for start, stop, size in slices)
+        cache["last"] = (key, new_state, new)
+        return means, new_state
+
+    def __getstate__(self) -> dict:
+        # Not step_with_kernels' cache: its numpy arrays and tensors share memory, which copies would split
+        state = super().__getstate__()
+        state.pop("_kernel_step_cache", None)
+        return state
+
+    def _kernel_step_buffers(self, batch_size: int, dtype: th.dtype) -> tuple:
+        """``step_with_kernels``' fixed buffers for one batch size: the state's (start, stop, size) in the
+        packed state array, in state order, its c block's size, the noise buffer (level-major, read by
+        the kernel only) with its per-level (1, batch, size_l) views, which ``th.randn`` fills, and an
+        empty episode-starts array."""
+        total = batch_size * sum(self.level_sizes)
+        slices = []
+        for level, size in enumerate(self.level_sizes):
+            start, stop = batch_size * sum(self.level_sizes[:level]), batch_size * sum(self.level_sizes[: level + 1])
+            slices += [(start, stop, size), (total + start, total + stop, size)]  # c_l, u_l
+        with th.inference_mode(False):  # normal tensors: written to inside and outside inference mode
+            noise = th.zeros(total, dtype=dtype)
+            views = [noise[start:stop].view(1, batch_size, size) for start, stop, size in slices[::2]]
+        return slices, total, noise, views, np.zeros(0, dtype=np.bool_)
 
 
 class LSTMCore(RecurrentCore):

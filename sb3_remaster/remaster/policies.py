@@ -46,11 +46,11 @@ class ReMASTERPolicy(BasePolicy):
     :param fast_backward: Differentiate the recurrence by hand in updates where the core can
         (``RecurrentCore.has_sequence_gradients``: the MTSRNN; same gradients as autograd, several
         times faster); False uses autograd, the reference.
-    :param cpu_kernels: Run the MTSRNN's no-grad passes over windows (the replay passes) and its
-        hand-written backward through compiled CPU kernels (numba, ``sb3_remaster.common.kernels``;
-        compiled on first use and cached on disk): None (default) whenever the policy is on the
-        CPU, True always (an error off the CPU), False never (PyTorch throughout: the reference,
-        and the path on CUDA). Acting (one step) and the LSTM run in PyTorch.
+    :param cpu_kernels: Run the MTSRNN's acting step, its no-grad passes over windows (the replay
+        passes) and its hand-written backward through compiled CPU kernels (numba,
+        ``sb3_remaster.common.kernels``; compiled on first use and cached on disk): None (default)
+        whenever the policy is on the CPU, True always (an error off the CPU), False never (PyTorch
+        throughout: the reference, and the path on CUDA). The LSTM runs in PyTorch.
     :param normalize_images: Unused (observations are vectors); kept for SB3's ``BasePolicy.load``.
     """
 
@@ -373,7 +373,14 @@ class ReMASTERPolicy(BasePolicy):
         :return: Action means (n_envs, action_dim) in [-1, 1] (float64) and the new state.
         """
         head = self.action_head
-        device = head.weight.device  # cheaper than BasePolicy.device, which walks the modules
+        weight = head.weight
+        core = self.core
+        # The MTSRNN's compiled step where its kernel path is on: the same maths and noise draws (numpy
+        # throughout, so no inference mode to enter)
+        if isinstance(core, MTSRNN) and core._kernels_for(weight):
+            means, new_state = core.step_with_kernels(observation, state, episode_starts, weight, head.bias)
+            return means.astype(np.float64), new_state
+        device = weight.device  # cheaper than BasePolicy.device, which walks the modules
         with th.inference_mode():
             x = th.as_tensor(observation, device=device).reshape(1, observation.shape[0], -1).float()
             if episode_starts.any():
