@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import multiprocessing
 import os
 import shutil
 import sys
@@ -259,6 +260,14 @@ def _copy_run(source: RunDir, target: RunDir) -> None:
     shutil.copytree(source.checkpoints.root, target.checkpoints.root, copy_function=os.link)
 
 
+def _fork_context() -> multiprocessing.context.BaseContext:
+    # Forked workers see CounterfactualReMASTER as __main__'s, as the run folders record it (a spawned
+    # worker would see __mp_main__'s and be refused as another run's class)
+    if "fork" not in multiprocessing.get_all_start_methods():
+        raise SystemExit("collapse_counterfactual.py forks its branch processes: it needs a POSIX system")
+    return multiprocessing.get_context("fork")
+
+
 def run_branch(spec: dict[str, Any]) -> str:
     """Resume one branch from its copy of the fork's checkpoint; returns its name."""
     name, changes, out = spec["name"], spec["changes"], Path(spec["out"])
@@ -429,7 +438,7 @@ def main(argv: list[str] | None = None) -> None:
         _copy_run(source, _run_dir(args.out / name / "run", args.variant, args.seed))
         specs.append(dict(name=name, changes=changes, out=str(args.out), variant=args.variant, seed=args.seed,
                           child_episodes=args.child_episodes, protocol=protocol, overrides=overrides))
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=_fork_context()) as pool:
         failed = []
         for spec, future in [(spec, pool.submit(run_branch, spec)) for spec in specs]:
             try:

@@ -281,3 +281,18 @@ def test_runs_acting_on_the_step_kernel_are_deterministic():
     for a, b in zip(first.rnn_states, second.rnn_states):
         np.testing.assert_array_equal(a, b)
     assert np.abs(first.rnn_states[0][:300]).sum() > 0
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+def test_replaced_parameters_are_seen_by_both_paths(kernels):
+    """load_state_dict(assign=True) replaces the Parameter objects: the cached lists follow."""
+    core = make_policy(dict(level_sizes=(8, 4), cpu_kernels=kernels)).core
+    x, state = th.randn(3, 2, 12), core.initial_state(2)
+    with th.no_grad():
+        core(x, state, deterministic=True)  # fills the caches
+    shifted = {name: value + 0.5 for name, value in core.state_dict().items()}
+    core.load_state_dict(shifted, assign=True)
+    fresh = make_policy(dict(level_sizes=(8, 4), cpu_kernels=False)).core
+    fresh.load_state_dict(shifted)
+    with th.no_grad():
+        th.testing.assert_close(core(x, state, deterministic=True)[0][0], fresh(x, state, deterministic=True)[0][0])

@@ -182,9 +182,13 @@ class SequenceReplayBuffer(ReplayBuffer):
         n_stored = self.buffer_size if self.full else self.pos
         oldest = self.pos if self.full else 0
         # Rows the original would not sample yet count as not stored (unsampled_newest)
-        n_stored -= min(n_stored, self.unsampled_newest)
+        held_back = min(n_stored, self.unsampled_newest)
+        n_stored -= held_back
         if n_stored == 0:
-            raise RuntimeError("Cannot sample from an empty SequenceReplayBuffer")
+            raise RuntimeError(
+                "Cannot sample from an empty SequenceReplayBuffer"
+                + (f" (its {held_back} rows are all held back by unsampled_newest)" if held_back else "")
+            )
         starts, env_indices, lengths = self._sample_window_starts(batch_size, n_stored, oldest)
         return self._get_windows(starts, env_indices, lengths, n_stored, oldest, env)
 

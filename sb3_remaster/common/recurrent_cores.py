@@ -181,16 +181,17 @@ class MTSRNN(RecurrentCore):
         self.biases = nn.ParameterList(nn.Parameter(th.zeros(size)) for size in level_sizes)
 
         # Plain lists of the same Parameter objects: indexing ParameterLists costs more than a
-        # step's arithmetic when acting (optimisers, load_state_dict and .to() update in place).
-        self._parameter_lists = tuple(
-            list(group)
-            for group in (self.recurrent_weights, self.bottom_up_weights, self.top_down_weights, self.biases)
-        )
+        # step's arithmetic when acting (rebuilt after a load or _apply, which may replace them)
+        self._parameter_lists: tuple[list[nn.Parameter], ...] | None = self._plain_parameter_lists()
 
         # Initialisation of the original code (spec 2.1): truncated normal inputs, small uniform rest.
         nn.init.trunc_normal_(self.input_weight, std=input_weight_std, a=-2 * input_weight_std, b=2 * input_weight_std)
         for weight in (*self.recurrent_weights, *self.bottom_up_weights, *self.top_down_weights):
             nn.init.uniform_(weight, -weight_init_range, weight_init_range)
+
+    def _plain_parameter_lists(self) -> tuple[list[nn.Parameter], ...]:
+        groups = (self.recurrent_weights, self.bottom_up_weights, self.top_down_weights, self.biases)
+        return tuple(list(group) for group in groups)
 
     def level_output_state_names(self) -> tuple[str, ...]:
         return tuple(f"c_{level + 1}" for level in range(self.n_levels))
@@ -231,6 +232,8 @@ class MTSRNN(RecurrentCore):
         for level, (clamp_c, clamp_u) in clamp.items():
             c[level] = clamp_c.expand(batch_size, -1)
             u[level] = clamp_u.expand(batch_size, -1)
+        if self._parameter_lists is None:  # after a load or _apply that may have replaced Parameters
+            self._parameter_lists = self._plain_parameter_lists()
         recurrent, bottom_up, top_down, biases = self._parameter_lists
         # Input projection of the whole window in one product: (seq_len, batch, size_1)
         input_drive = th.addmm(biases[0], x.reshape(seq_len * batch_size, -1), self.input_weight)
@@ -367,7 +370,10 @@ class MTSRNN(RecurrentCore):
         The kernels' packed parameter vector (``kernels.MTSRNNLayout``), as a numpy view of one flat
         tensor that the parameters themselves are views of: the optimisers, ``load_state_dict`` and
         Polyak updates change it in place, so it never needs packing. Rebuilt (and the parameters
-        re-pointed into it) when a parameter's storage moved (``.double()``, ``.to()``, a copy).
+        re-pointed into it) when a parameter's storage moved (``.double()``, ``.to()``, a copy) or
+        a Parameter was replaced through ``load_state_dict`` or ``_apply``. (A Parameter assigned
+        directly, ``core.input_weight = nn.Parameter(...)``, is not seen: load weights with
+        ``load_state_dict``.) Not thread-safe: one policy acts and updates in one thread.
         """
         from sb3_remaster.common.kernels import MTSRNNLayout
 
@@ -376,7 +382,8 @@ class MTSRNN(RecurrentCore):
         if layout is None:
             layout = self._kernel_layout = MTSRNNLayout.from_core(self)
             self._kernel_leaks = np.array(self._leaks, dtype=np.float64)
-            self._kernel_params = list(self.parameters())  # walking the ParameterLists each call is slow
+        if getattr(self, "_kernel_params", None) is None:  # walking the ParameterLists each call is slow
+            self._kernel_params = list(self.parameters())
         pointers = [p.data_ptr() for p in self._kernel_params]
         if pointers != getattr(self, "_kernel_pointers", None):
             params = dict(self.named_parameters())
@@ -549,6 +556,21 @@ class MTSRNN(RecurrentCore):
         state = super().__getstate__()
         state.pop("_kernel_step_cache", None)
         return state
+
+    def _forget_kernel_parameters(self) -> None:
+        # The Parameter objects may be replaced (load_state_dict(assign=True), .to() with
+        # torch.__future__'s overwrite_module_params_on_conversion): look them up again
+        self._kernel_params = None
+        self._kernel_pointers = None
+        self._parameter_lists = None
+
+    def _apply(self, fn, recurse=True):  # type: ignore[override]
+        self._forget_kernel_parameters()
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:  # type: ignore[override]
+        self._forget_kernel_parameters()
+        super()._load_from_state_dict(*args, **kwargs)
 
     def _kernel_step_buffers(self, batch_size: int, dtype: th.dtype) -> tuple:
         """``step_with_kernels``' fixed buffers for one batch size: the state's (start, stop, size) in the
