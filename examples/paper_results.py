@@ -27,6 +27,7 @@ What is computed (the choices are explained in the generated page):
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -107,7 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             REPO / "results" / "reliability",
             results,
             figure=out / "collapse_diagnostics.png",
-            figure_link="results/collapse_diagnostics.png",
+            figure_link=os.path.relpath(out / "collapse_diagnostics.png", doc.parent),
             diagnosed={"ReMASTER seed 4 (a rerun with the diagnostics, identical to the original run)": rerun}
             if rerun.exists() else None,
         )
