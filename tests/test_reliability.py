@@ -16,6 +16,8 @@ from sb3_remaster.experiments.reliability import (
     summarize,
     write_summary,
 )
+from sb3_remaster.experiments.reporting import write_csv
+from sb3_remaster.experiments.run_dir import CSV_COLUMNS
 from sb3_remaster.experiments.runner import resolve_settings
 from sb3_remaster.experiments.variants import get_variant
 
@@ -61,12 +63,19 @@ def test_arms_change_one_thing_and_resolve():
         get_arm("nope")
 
 
-def test_summary_reads_runs_of_both_roots(tmp_path):
-    def write_run(path, success):
-        path.mkdir(parents=True)
-        lines = ["phase,success"] + [f"1,{s}" for s in success]
-        (path / "episodes.csv").write_text("\n".join(lines) + "\n")
+def write_run(path, success):
+    """A run folder whose episodes.csv holds phase-1 episodes of 10 env steps with these successes."""
+    path.mkdir(parents=True)
+    rows = [
+        dict.fromkeys(CSV_COLUMNS, 0)
+        | dict(phase=1, sequence="RGB", phase_episode=i, episode=i, timesteps=10 * (i + 1), steps=10, success=s,
+               wall_time=float(i))
+        for i, s in enumerate(success)
+    ]
+    write_csv(path / "episodes.csv", rows, CSV_COLUMNS)
 
+
+def test_summary_reads_runs_of_both_roots(tmp_path):
     write_run(tmp_path / "protocol/remaster/seed_0", [1] * 12_000)
     write_run(tmp_path / "study/target_network/remaster/seed_3", [1] * 500 + [0] * 500)
     rows = summarize(tmp_path / "study", tmp_path / "protocol")
@@ -83,11 +92,8 @@ def test_collapse_timeline_bins_the_logged_diagnostics_around_each_collapse(tmp_
     from sb3_remaster.experiments.reliability import collapse_timeline, plot_collapse_diagnostics
 
     run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    success = [1] * 1000 + [0] * 400
     # 10 env steps per episode; the saturation diagnostic jumps 100 episodes before the fall
-    lines = ["phase,success,timesteps"] + [f"1,{s},{10 * (i + 1)}" for i, s in enumerate(success)]
-    (run_dir / "episodes.csv").write_text("\n".join(lines) + "\n")
+    write_run(run_dir, [1] * 1000 + [0] * 400)
     logger = configure(str(run_dir / "tb"), ["tensorboard"])
     for episode in range(0, 1400, 10):
         logger.record("train/mean_saturation_dim_0", 0.9 if episode >= 900 else 0.1)
@@ -106,11 +112,6 @@ def test_collapse_timeline_bins_the_logged_diagnostics_around_each_collapse(tmp_
 
 def test_page_section_lists_every_seed_and_tests_each_arm(tmp_path):
     from sb3_remaster.experiments.reliability import page_section
-
-    def write_run(path, success):
-        path.mkdir(parents=True)
-        lines = ["phase,success,timesteps"] + [f"1,{s},{10 * (i + 1)}" for i, s in enumerate(success)]
-        (path / "episodes.csv").write_text("\n".join(lines) + "\n")
 
     for seed in range(3):  # baseline: every seed collapses
         write_run(tmp_path / "protocol/remaster" / f"seed_{seed}", [1] * 500 + [0] * 11_500)

@@ -18,7 +18,6 @@ compares an arm's collapse count with the baseline's.
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -35,6 +34,7 @@ from sb3_remaster.experiments.reporting import (
     moving_average,
     write_csv,
 )
+from sb3_remaster.experiments.run_dir import RunDir, read_episode_log
 
 #: Where the study's runs go, and where the paper-settings seeds of the reproduction already are.
 RELIABILITY_ROOT = Path("results/reliability")
@@ -152,10 +152,16 @@ def run_dirs(root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT)
     ]
 
 
+def phase1_log(run_dir: Path) -> dict[str, np.ndarray]:
+    """The phase-1 rows of a run's ``episodes.csv``, one array per column (``read_episode_log``)."""
+    log = read_episode_log(RunDir(run_dir).episodes_path)
+    phase1 = log["phase"] == 1
+    return {column: values[phase1] for column, values in log.items()}
+
+
 def phase1_success(run_dir: Path) -> np.ndarray:
-    """Per-episode success of phase 1 from a run's ``episodes.csv``."""
-    with open(run_dir / "episodes.csv", newline="") as handle:
-        return np.array([int(row["success"]) for row in csv.DictReader(handle) if row["phase"] == "1"], dtype=int)
+    """Per-episode success (0/1) of phase 1 from a run's ``episodes.csv``."""
+    return phase1_log(run_dir)["success"].astype(int)
 
 
 def summarize(
@@ -219,12 +225,6 @@ DIAGNOSTIC_TAGS = (
 TIMELINE_BINS = ((-1000, -500), (-500, -150), (-150, 0), (0, 150), (150, 500))
 
 
-def episode_timesteps(run_dir: Path, phase: int = 1) -> np.ndarray:
-    """Env steps of the run at the end of each episode of ``phase`` (``episodes.csv``)."""
-    with open(run_dir / "episodes.csv", newline="") as handle:
-        return np.array([int(row["timesteps"]) for row in csv.DictReader(handle) if row["phase"] == str(phase)])
-
-
 def collapse_timeline(
     run_dir: Path, tags: Sequence[str] = DIAGNOSTIC_TAGS, bins: Sequence[tuple[int, int]] = TIMELINE_BINS
 ) -> list[dict[str, Any]]:
@@ -235,10 +235,11 @@ def collapse_timeline(
     :return: One row per (collapse, bin): ``collapse`` (its index), ``start``, ``bin`` ("lo..hi"
         episodes from the start) and the mean of each tag (NaN where no dump falls in the bin).
     """
-    collapses = find_collapses(phase1_success(run_dir))
+    log = phase1_log(run_dir)
+    collapses = find_collapses(log["success"].astype(int))
     if not collapses:
         return []
-    steps = episode_timesteps(run_dir)
+    steps = log["timesteps"]
     scalars = load_training_scalars(run_dir, tags)
     rows = []
     for index, collapse in enumerate(collapses):
@@ -270,8 +271,8 @@ def plot_collapse_diagnostics(
 
     fig, axes = plt.subplots(len(tags) + 1, 1, figsize=(7.5, 1.7 * (len(tags) + 1)), sharex=True)
     for label, run_dir in run_dirs.items():
-        success = phase1_success(run_dir)
-        steps = episode_timesteps(run_dir)
+        log = phase1_log(run_dir)
+        success, steps = log["success"].astype(int), log["timesteps"]
         rate = rolling_success(success)
         scalars = load_training_scalars(run_dir, tags)
         for index, collapse in enumerate(find_collapses(success)):
