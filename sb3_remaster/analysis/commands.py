@@ -62,6 +62,21 @@ class Rollout:
     meta: Mapping[str, Any] = field(default_factory=dict)
 
 
+def roll_out(model_path: str, rollout: Rollout, max_steps: int | None = None) -> EpisodeRecording:
+    """Record ``rollout.episodes`` episodes of a saved model, labelled with its file name as the agent."""
+    meta = dict(rollout.meta)
+    meta.setdefault("agent", os.path.splitext(os.path.basename(model_path))[0])
+    return record_episodes(
+        load_model(model_path),
+        dict(rollout.env_kwargs),
+        rollout.episodes,
+        seed=rollout.seed,
+        deterministic=rollout.deterministic,
+        max_steps=max_steps,
+        meta=meta,
+    )
+
+
 def load_input(path: str, rollout: Rollout | None = None, say: Say | None = None) -> EpisodeRecording:
     """Recorded episodes from a ``.npz``, or recorded now from a saved model (``.zip``)."""
     if path.endswith(".npz"):
@@ -69,18 +84,8 @@ def load_input(path: str, rollout: Rollout | None = None, say: Say | None = None
     rollout = rollout or Rollout()
     if not os.path.exists(path) and os.path.exists(path + ".zip"):
         path += ".zip"
-    model = load_model(path)
-    meta = dict(rollout.meta)
-    meta.setdefault("agent", os.path.splitext(os.path.basename(path))[0])
     (say or _quiet)(f"recording {rollout.episodes} episodes of {path} (seed {rollout.seed}) ...")
-    return record_episodes(
-        model,
-        dict(rollout.env_kwargs),
-        rollout.episodes,
-        seed=rollout.seed,
-        deterministic=rollout.deterministic,
-        meta=meta,
-    )
+    return roll_out(path, rollout)
 
 
 def choose(
@@ -136,19 +141,7 @@ def record(
 ) -> RecordResult:
     """Roll out a saved model and write its episodes (``out``, ``.npz``) and a per-episode CSV
     (length, success, return and reach steps)."""
-    rollout = rollout or Rollout()
-    model = load_model(model_path)
-    meta = dict(rollout.meta)
-    meta.setdefault("agent", os.path.splitext(os.path.basename(model_path))[0])
-    rec = record_episodes(
-        model,
-        dict(rollout.env_kwargs),
-        rollout.episodes,
-        seed=rollout.seed,
-        deterministic=rollout.deterministic,
-        max_steps=max_steps,
-        meta=meta,
-    )
+    rec = roll_out(model_path, rollout or Rollout(), max_steps)
     path = rec.save(out)
     rows = []
     for e in range(rec.n_episodes):
