@@ -246,10 +246,6 @@ def load_diagnostics(branch_dir: Path) -> np.ndarray:
     return np.concatenate([np.load(f) for f in files]) if files else np.zeros((0, len(COLUMNS)))
 
 
-def _run_dir(root: Path, variant: str, seed: int) -> RunDir:
-    return RunDir.of(root, variant, seed)
-
-
 def _copy_run(source: RunDir, target: RunDir) -> None:
     """A branch's copy of the parent's run folder at the fork: small files copied, the checkpoint's
     large files hard-linked (checkpoints are replaced, never written in place)."""
@@ -432,10 +428,10 @@ def main(argv: list[str] | None = None) -> None:
     if result.status != "interrupted":
         sys.exit(f"the rerun never reached --fork-at {args.fork_at} env steps: no branches")
     # 2. every branch from a copy of that checkpoint
-    source = _run_dir(args.out / "run", args.variant, args.seed)
+    source = RunDir.of(args.out / "run", args.variant, args.seed)
     specs = []
     for name, changes in args.branches.items():
-        _copy_run(source, _run_dir(args.out / name / "run", args.variant, args.seed))
+        _copy_run(source, RunDir.of(args.out / name / "run", args.variant, args.seed))
         specs.append(dict(name=name, changes=changes, out=str(args.out), variant=args.variant, seed=args.seed,
                           child_episodes=args.child_episodes, protocol=protocol, overrides=overrides))
     with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=_fork_context()) as pool:
