@@ -662,10 +662,10 @@ class ReMASTER(OffPolicyAlgorithm):
         for optimizer, grads in ((policy.critic_optimizer, critic_grads), (policy.actor_optimizer, actor_grads)):
             for param, grad in zip(params, grads):
                 param.grad = grad
-            present = [grad for grad in grads if grad is not None]
-            grad_norms.append(th.nn.utils.get_total_norm(present))
-            if self.max_grad_norm < math.inf:
-                th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+            if self.max_grad_norm < math.inf:  # clip_grad_norm_ returns the norm before clipping
+                grad_norms.append(th.nn.utils.clip_grad_norm_(params, self.max_grad_norm))
+            else:
+                grad_norms.append(th.nn.utils.get_total_norm([grad for grad in grads if grad is not None]))
             optimizer.step()
         policy.zero_grad(set_to_none=True)
         if self.target_policy is not None:
