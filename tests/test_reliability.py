@@ -117,9 +117,23 @@ def test_page_section_lists_every_seed_and_tests_each_arm(tmp_path):
         write_run(tmp_path / "protocol/remaster" / f"seed_{seed}", [1] * 500 + [0] * 11_500)
     for seed in range(3):  # an arm without collapses, and one seed still running (not counted)
         write_run(tmp_path / "results/reliability/target_network/remaster" / f"seed_{seed}", [1] * 12_000)
+    # a seed stopped at its collapse (decided, counted) and one still running without one (not counted)
     write_run(tmp_path / "results/reliability/target_network/remaster/seed_3", [1] * 500 + [0] * 400)
+    write_run(tmp_path / "results/reliability/target_network/remaster/seed_4", [1] * 900)
     text = "\n".join(page_section(tmp_path / "results/reliability", tmp_path / "protocol"))
     assert "| baseline | 3 / 3 | - |" in text
-    assert f"| target_network | 0 / 3 | {fisher_exact(0, 3, 3, 0):.3g} |" in text
-    assert text.count("| target_network | ") == 5  # four seeds and the count
+    assert f"| target_network | 1 / 4 | {fisher_exact(1, 3, 3, 0):.3g} |" in text
+    assert text.count("| target_network | ") == 6  # five seeds and the count
     assert (tmp_path / "results/reliability/summary.csv").exists()
+
+
+def test_stop_at_collapse_fires_at_the_first_collapse_only_from_the_newest_episodes():
+    from sb3_remaster.experiments.reliability import stop_at_collapse
+
+    success = np.array([1] * 3000 + [0] * 200)
+    fired = [n for n in range(1, len(success) + 1) if stop_at_collapse(None, success[:n])]
+    (end,) = find_collapses(success)
+    assert fired[0] == end.end + 1  # the episode that ends the first collapsed window
+    assert not any(stop_at_collapse(None, np.array([1] * 3000 + [0] * 200)[:n]) for n in range(100, 3001, 50))
+    slow = np.array([1] * 1000 + [1, 0] * 500 + [0] * 1000)  # a slow fall is not a collapse
+    assert not stop_at_collapse(None, slow)

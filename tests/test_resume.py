@@ -248,3 +248,30 @@ def test_committed_run_directories_are_recognised_read_only():
     model = ReMASTER.load(RunDir(first_done).phase_model(min(RunDir(first_done).phase_models())))
     assert model.num_timesteps > 0
     assert {path: listing(path) for path in runs} == before
+
+
+def test_stop_when_stops_the_run_resumably_and_sees_the_phase_so_far(tmp_path, uninterrupted):
+    reference, log = uninterrupted
+    seen = []
+
+    def after_four_in_phase_1(phase, success):
+        seen.append((phase.index, len(success)))
+        return phase.index == 1 and len(success) == 4
+
+    first = run_experiment(
+        "remaster", 0, tmp_path, protocol=PROTOCOL, overrides=TINY, stop_when=after_four_in_phase_1
+    )
+    assert first.status == "stopped"
+    assert seen[:4] == [(1, 1), (1, 2), (1, 3), (1, 4)]
+    state = RunDir(first.run_dir).checkpoints.latest()
+    assert state is not None and state.collection and state.phase_episodes >= 4
+    # Resumed, the condition is shown the whole phase so far, not only the episodes after the resume
+    seen.clear()
+    second = run_experiment(
+        "remaster", 0, tmp_path, protocol=PROTOCOL, overrides=TINY, stop_when=lambda phase, success: seen.append(
+            (phase.index, len(success))
+        )
+    )
+    assert second.status == "finished"
+    assert seen[0] == (1, state.phase_episodes + 1)
+    assert _rows(second.run_dir) == _rows(reference.run_dir)

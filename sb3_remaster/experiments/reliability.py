@@ -7,7 +7,8 @@ into ``results/reliability/<arm>/remaster/seed_<N>/``; the paper's settings are 
 whose first seeds may stay under ``results/protocol/remaster/``.
 
 A **collapse** (the issue's definition): the 100-episode success rate falls from >= 0.75 to < 0.25
-within 150 episodes. ``summarize`` writes ``summary.csv`` (``SUMMARY_COLUMNS``) and ``fisher_exact``
+within 150 episodes; a seed of an arm other than the baseline is stopped at its first collapse,
+which decides it (``stop_at_collapse``). ``summarize`` writes ``summary.csv`` (``SUMMARY_COLUMNS``) and ``fisher_exact``
 compares an arm's collapse count with the baseline's.
 
     python -m sb3_remaster.experiments.reliability arms
@@ -44,6 +45,8 @@ PHASE1 = make_protocol(episodes=[12_000], sequences=["RGB"], decay_episodes=[300
 
 #: An arm other than the baseline is stopped once this many of its seeds have collapsed (issue 16)
 STOP_AFTER_COLLAPSED_SEEDS = 2
+#: The episodes a collapse ending at the newest episode can span: the success window plus ``within``
+COLLAPSE_SPAN = 100 + 150
 
 SUMMARY_COLUMNS = ("arm", "seed", "episodes", "final_success", "collapses", "first_collapse_episode")
 
@@ -78,6 +81,11 @@ ARMS: dict[str, Arm] = {
         Arm("baseline", "none: the paper's settings as the authors' code runs them"),
         Arm("paper_env", "the paper text's environment (every paper-vs-code parameter)", PAPER_ENV),
         Arm("actor_target_clip", "actor targets clipped to the action range [-1, 1]", {"actor_target_clip": 1.0}),
+        Arm(
+            "clip_actions",
+            "executed actions clipped to [-1, 1] in the env (the paper's env; the code's turns faster beyond)",
+            {"env.clip_actions": True},
+        ),
         Arm("max_grad_norm_1", "each loss's gradient clipped to norm 1", {"max_grad_norm": 1.0}),
         Arm("rho_max_1", "importance ratio truncated at 1 instead of 16", {"rho_max": 1.0}),
         Arm(
@@ -135,6 +143,13 @@ def find_collapses(
             collapses.append(Collapse(last_high + window - 1, i + window - 1))
             last_high = None
     return collapses
+
+
+def stop_at_collapse(phase: Any, success: np.ndarray) -> bool:
+    """``run_experiment``'s ``stop_when`` for the arms: stop a seed at its first collapse, which
+    decides it (the study asks for seeds at >= 0.95 *without* a collapse). Only the newest
+    ``COLLAPSE_SPAN`` episodes are looked at: an earlier collapse would have stopped the run."""
+    return bool(find_collapses(success[-(COLLAPSE_SPAN + 1) :]))
 
 
 # ----- summary -------------------------------------------------------------------------------------
@@ -302,10 +317,10 @@ def plot_collapse_diagnostics(
 # ----- the results page --------------------------------------------------------------------------
 def arm_counts(rows: Sequence[Mapping[str, Any]], finished_only: bool = True) -> dict[str, tuple[int, int]]:
     """Per arm: (seeds that collapsed, seeds in all), from ``summarize``'s rows; by default of the
-    seeds that finished phase 1 only."""
+    decided seeds only: those that finished phase 1 or were stopped at a collapse."""
     counts: dict[str, tuple[int, int]] = {}
     for row in rows:
-        if finished_only and row["final_success"] == "":
+        if finished_only and row["final_success"] == "" and int(row["collapses"]) == 0:
             continue
         collapsed, total = counts.get(row["arm"], (0, 0))
         counts[row["arm"]] = (collapsed + int(int(row["collapses"]) > 0), total + 1)
@@ -337,7 +352,8 @@ def page_section(
     lines += [
         "Phase 1 at the paper's settings with one change per arm (`python -m sb3_remaster.experiments.reliability "
         "arms`); a collapse: the 100-episode success falls from >= 0.75 to < 0.25 within 150 episodes. Every seed "
-        "(final success over the last 1,000 episodes, empty while a run is unfinished; "
+        "(final success over the last 1,000 episodes; '-' for a run that is unfinished or, in an arm other than the "
+        "baseline, was stopped at its first collapse, which decides the seed; "
         f"`{shown_path(root / 'summary.csv')}`):",
         "",
         "| arm | seed | episodes | final success | collapses | first collapse (episode) |",
@@ -349,7 +365,7 @@ def page_section(
         lines.append("| " + " | ".join(str(cell) for cell in cells) + f" | {'-' if first == '' else first} |")
     counts = arm_counts(rows)
     base = counts.get("baseline", (0, 0))
-    lines += ["", "Of the seeds that finished phase 1:", ""]
+    lines += ["", "Of the decided seeds (finished phase 1, or stopped at a collapse):", ""]
     lines += ["| arm | seeds collapsed / seeds | Fisher exact p against the baseline (two-sided) |"]
     lines += ["|---|---|---|"]
     for arm, (collapsed, total) in counts.items():
@@ -395,6 +411,10 @@ def _run(args: argparse.Namespace) -> None:
         if arm.name != "baseline" and collapsed >= STOP_AFTER_COLLAPSED_SEEDS:  # the baseline runs every seed
             print(f"{arm.name}: stopped, {collapsed} of its seeds collapsed (the study stops an arm at 2)")
             break
+        seed_row = next((row for row in rows if row["seed"] == seed), None)
+        if arm.name != "baseline" and seed_row is not None and int(seed_row["collapses"]) > 0:
+            print(f"{arm.name} seed {seed}: decided, collapsed at episode {seed_row['first_collapse_episode']}")
+            continue
         result = run_experiment(
             "remaster",
             seed,
@@ -403,6 +423,7 @@ def _run(args: argparse.Namespace) -> None:
             overrides=dict(arm.overrides),
             torch_threads=1,
             handle_signals=True,
+            stop_when=None if arm.name == "baseline" else stop_at_collapse,
         )
         print(f"{arm.name} seed {seed}: {result.status}, {result.episodes} episodes, {result.seconds:.0f} s")
         if result.status == "interrupted":

@@ -207,8 +207,9 @@ def neuronal_noise_stds(model: ReMASTER) -> tuple[float, ...]:
 
 @dataclass(frozen=True)
 class RunResult:
-    """What ``run_experiment`` did: ``status`` is ``"finished"``, ``"skipped"`` (already done) or
-    ``"interrupted"`` (stopped by a signal after a checkpoint)."""
+    """What ``run_experiment`` did: ``status`` is ``"finished"``, ``"skipped"`` (already done),
+    ``"interrupted"`` (stopped by a signal or ``stop_at_timesteps`` after a checkpoint) or
+    ``"stopped"`` (by ``stop_when``, after a checkpoint)."""
 
     status: str
     run_dir: Path
@@ -223,6 +224,8 @@ class RunResult:
 
 
 PhaseCallback = Callable[[str, ReMASTER, Phase], None]
+#: ``stop_when(phase, success)``: True stops the run; ``success`` is the phase's per-episode 0/1 so far
+StopCondition = Callable[[Phase, np.ndarray], bool]
 
 
 # ----- the phase loop ------------------------------------------------------------------------------
@@ -267,6 +270,8 @@ class _ProtocolCallback(BaseCallback):
                 run.log_episode(self.model, self.phase, info)
                 self.logger.record("protocol/phase", self.phase.index)
                 self._episode_ended = True
+                if run.stop_when is not None and run.stop_when(self.phase, np.asarray(run.phase_success)):
+                    run.stop_requested = run.stopped_by_condition = True
         return True
 
 
@@ -287,6 +292,7 @@ class _Run:
         callbacks: Callable[[ReMASTER, Phase], list[BaseCallback]] | None,
         model_class: type[ReMASTER] = ReMASTER,
         stop_at_timesteps: int | None = None,
+        stop_when: StopCondition | None = None,
     ) -> None:
         self.variant = variant
         self.seed = int(seed)
@@ -302,6 +308,8 @@ class _Run:
         self.extra_callbacks = callbacks
         self.model_class = model_class
         self.stop_at_timesteps = stop_at_timesteps
+        self.stop_when = stop_when
+        self.stopped_by_condition = False
         self.checkpoints = run_dir.checkpoints
         self.phases = [phase for phase in protocol if variant.runs_phase(phase.index)]
         self.stop_requested = False
@@ -310,6 +318,7 @@ class _Run:
         self.phase_started = False
         self.phase_index = self.phases[0].index
         self.recent_success: deque[bool] = deque(maxlen=100)
+        self.phase_success: list[bool] = []  # every episode of the phase so far, for stop_when
         self._last_checkpoint = time.monotonic()
         self._last_progress = 0.0
         self.started = time.time()
@@ -346,6 +355,7 @@ class _Run:
         )
         self.phase_episodes += 1
         self.recent_success.append(success)
+        self.phase_success.append(success)
         self.write_progress("running")
 
     def write_progress(self, status: str, force: bool = False) -> None:
@@ -452,6 +462,9 @@ class _Run:
                 self.phase_index = state.phase
                 self.phase_started = state.phase_started
                 self.phase_episodes = state.phase_episodes
+                if state.phase_started:  # the kept rows of the phase, for stop_when
+                    log = read_episode_log(self.run_dir.episodes_path)
+                    self.phase_success = [bool(x) for x in log["success"][log["phase"] == state.phase]]
                 model = self._load(state)
             positions = [phase.index for phase in self.phases]
             for phase in self.phases[positions.index(self.phase_index) :]:
@@ -471,6 +484,7 @@ class _Run:
                     self.phase_started = True
                     self.phase_episodes = 0
                     self.recent_success.clear()
+                    self.phase_success.clear()
                 assert model is not None
                 for hook in self.variant.hooks_for(phase.index):
                     PHASE_HOOKS[hook](model)
@@ -490,8 +504,8 @@ class _Run:
                         progress_bar=self.progress_bar,
                     )
                 if self.phase_episodes < phase.episodes:  # stopped by a signal, after a checkpoint
-                    self.write_progress("interrupted", force=True)
-                    return self._result("interrupted", model, start)
+                    self.write_progress(self._stop_status(), force=True)
+                    return self._result(self._stop_status(), model, start)
                 self._save_model(model, self.run_dir.phase_model(phase.index))
                 if self.phase_callback is not None:
                     self.phase_callback("phase_end", model, phase)
@@ -501,8 +515,8 @@ class _Run:
                     self.phase_episodes = 0
                     self.checkpoint(model, mid_phase=False)
                     if self.stop_requested:
-                        self.write_progress("interrupted", force=True)
-                        return self._result("interrupted", model, start)
+                        self.write_progress(self._stop_status(), force=True)
+                        return self._result(self._stop_status(), model, start)
             assert model is not None
             self._finish(model, time.perf_counter() - start)
             return self._result("finished", model, start)
@@ -557,10 +571,13 @@ class _Run:
         self.checkpoints.remove()
         self.write_progress("done", force=True)
 
+    def _stop_status(self) -> str:
+        return "stopped" if self.stopped_by_condition else "interrupted"
+
     def _result(self, status: str, model: ReMASTER | None, start: float) -> RunResult:
         assert self.episode_log is not None
         timesteps = 0 if model is None else int(model.num_timesteps)
-        if status == "interrupted" and self._checkpoint_timesteps is not None:
+        if status in ("interrupted", "stopped") and self._checkpoint_timesteps is not None:
             timesteps = self._checkpoint_timesteps  # not the step taken after the checkpoint
         seconds = time.perf_counter() - start
         return RunResult(status, self.run_dir.root, self.episode_log.rows, timesteps, seconds)
@@ -673,6 +690,7 @@ def run_experiment(
     callbacks: Callable[[ReMASTER, Phase], list[BaseCallback]] | None = None,
     model_class: type[ReMASTER] = ReMASTER,
     stop_at_timesteps: int | None = None,
+    stop_when: StopCondition | None = None,
 ) -> RunResult:
     """
     Run one agent of ``variant`` through ``protocol`` into ``out/<variant>/seed_<seed>``, resuming
@@ -704,6 +722,10 @@ def run_experiment(
     :param stop_at_timesteps: Stop as on a signal (checkpoint, return ``"interrupted"``) at the first
         point between two rollouts at or after this many env steps of the run; a rerun resumes there
         (``examples/collapse_counterfactual.py`` forks runs this way).
+    :param stop_when: Called as ``stop_when(phase, success)`` after every logged episode, with the
+        phase's per-episode success (0/1, in order) so far, also across a resume; True stops the run
+        as a signal does (checkpoint, resumable) and returns ``"stopped"``. The reliability study
+        stops a seed at its first collapse this way.
     :return: What happened (``RunResult``).
     """
     variant = get_variant(variant)
@@ -753,6 +775,7 @@ def run_experiment(
             callbacks,
             model_class=model_class,
             stop_at_timesteps=stop_at_timesteps,
+            stop_when=stop_when,
         )
         try:
             with _stop_on_signals(run, handle_signals):
