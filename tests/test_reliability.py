@@ -137,3 +137,35 @@ def test_stop_at_collapse_fires_at_the_first_collapse_only_from_the_newest_episo
     assert not any(stop_at_collapse(None, np.array([1] * 3000 + [0] * 200)[:n]) for n in range(100, 3001, 50))
     slow = np.array([1] * 1000 + [1, 0] * 500 + [0] * 1000)  # a slow fall is not a collapse
     assert not stop_at_collapse(None, slow)
+
+
+def test_rank_auc_is_the_probability_that_a_positive_exceeds_a_negative():
+    from sb3_remaster.experiments.reliability import rank_auc
+
+    assert rank_auc(np.array([3.0, 4.0, 5.0]), np.array([1.0, 2.0, 3.0])) == pytest.approx(8.5 / 9)
+    assert rank_auc(np.array([1.0]), np.array([1.0])) == 0.5
+    assert math.isnan(rank_auc(np.zeros(0), np.ones(3)))
+
+
+def test_precursor_auc_finds_a_diagnostic_that_rises_before_each_collapse(tmp_path):
+    from stable_baselines3.common.logger import configure
+
+    from sb3_remaster.experiments.reliability import precursor_auc
+
+    runs = []
+    for seed, collapses in enumerate((True, False)):
+        run_dir = tmp_path / f"seed_{seed}"
+        write_run(run_dir, [1] * 1000 + ([0] * 400 if collapses else [1] * 400))
+        logger = configure(str(run_dir / "tb"), ["tensorboard"])
+        for episode in range(0, 1400, 10):
+            # "warning" rises 100 episodes before seed 0's collapse (its start: episode 1024); "noise" never
+            logger.record("train/warning", 1.0 if collapses and 924 <= episode < 1024 else 0.0)
+            logger.record("train/noise", float(episode % 3))
+            logger.dump(step=10 * (episode + 1))
+        logger.close()
+        runs.append(run_dir)
+    result = precursor_auc(runs, ["train/warning", "train/noise"], lead=150)
+    auc, n_before, n_high = result["train/warning"]
+    assert n_before == 15 and n_high > 100
+    assert auc > 0.8
+    assert 0.3 < result["train/noise"][0] < 0.7

@@ -271,6 +271,62 @@ def collapse_timeline(
     return rows
 
 
+#: Tags every run of the study has logged, the reproduction's baseline seeds included
+COMMON_TAGS = (
+    "train/rho_mean",
+    "train/rho_clipped_fraction",
+    "train/actor_loss",
+    "train/critic_loss",
+    "train/value_loss_level_1",
+    "train/value_loss_level_2",
+)
+
+
+def rank_auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """The probability that a positive value exceeds a negative one, ties counting half (the
+    Mann-Whitney U over the number of pairs, the ROC curve's area); NaN without both."""
+    if len(positive) == 0 or len(negative) == 0:
+        return math.nan
+    p, n = np.asarray(positive)[:, None], np.asarray(negative)[None, :]
+    return float(np.mean((p > n) + 0.5 * (p == n)))
+
+
+def precursor_auc(
+    run_dirs: Sequence[Path], tags: Sequence[str] = COMMON_TAGS, lead: int = 150, high: float = 0.75
+) -> dict[str, tuple[float, int, int]]:
+    """
+    How well each logged diagnostic tells that a collapse is coming: over the TensorBoard dumps of
+    phase 1 of every run, those in the ``lead`` episodes before a collapse's start (the last window
+    at >= ``high`` success) against those at >= ``high`` 100-episode success that are not within
+    ``lead`` episodes of a collapse (in every run, collapsed or not: the agent doing well and staying
+    so). AUC 0.5: no signal; near 1 (0): the value is higher (lower) before a collapse.
+
+    :return: Per tag: (AUC, dumps before a collapse, dumps at high success otherwise).
+    """
+    pooled: dict[str, tuple[list[float], list[float]]] = {tag: ([], []) for tag in tags}
+    for run_dir in run_dirs:
+        log = phase1_log(run_dir)
+        success, steps = log["success"].astype(int), log["timesteps"]
+        rate = np.full(len(success), np.nan)
+        rate[99:] = rolling_success(success)
+        collapses = find_collapses(success)
+        scalars = load_training_scalars(run_dir, tags)
+        for tag in tags:
+            x, y = scalars.get(tag, (np.zeros(0), np.zeros(0)))
+            episodes = np.searchsorted(steps, x)  # the episode each dump falls in
+            inside = episodes < len(steps)
+            for episode, value in zip(episodes[inside], y[inside]):
+                before = any(c.start - lead <= episode < c.start for c in collapses)
+                near = any(c.start - lead <= episode <= c.end + lead for c in collapses)
+                if before:
+                    pooled[tag][0].append(value)
+                elif not near and rate[episode] >= high:
+                    pooled[tag][1].append(value)
+    return {
+        tag: (rank_auc(np.array(pos), np.array(neg)), len(pos), len(neg)) for tag, (pos, neg) in pooled.items()
+    }
+
+
 def plot_collapse_diagnostics(
     run_dirs: Mapping[str, Path],
     path: Path,
@@ -377,6 +433,7 @@ def page_section(
         "compiled kernels (PyTorch float32), later runs use the kernels (float32, other rounding); the dynamics "
         "are chaotic, so each seed is an independent draw either way.",
     ]
+    lines += precursor_lines(root, protocol_root)
     for label, run_dir in (diagnosed or {}).items():
         timeline = collapse_timeline(run_dir)
         if not timeline:
@@ -398,6 +455,29 @@ def page_section(
         plot_collapse_diagnostics(diagnosed, figure)
         lines += ["", f"![diagnostics around a collapse]({figure_link or figure})"]
     return lines + [""]
+
+
+def precursor_lines(root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT) -> list[str]:
+    """The page's table of ``precursor_auc``: the tags every run logged over the baseline's seeds, and
+    the update diagnostics over every run that logged them (any arm; a pooled, rougher measure)."""
+    runs = run_dirs(root, protocol_root)
+    baseline = [path for arm, _, path in runs if arm == "baseline"]
+    everything = [path for _, _, path in runs]
+    tables = [("the baseline's seeds", baseline, COMMON_TAGS), ("every run of the study", everything, DIAGNOSTIC_TAGS)]
+    lines = [
+        "",
+        "Which logged quantity tells that a collapse is coming: the AUC of each TensorBoard diagnostic for the dumps "
+        "in the 150 episodes before a collapse's start against those at >= 0.75 success away from any collapse "
+        "(`precursor_auc`; 0.5 is no signal, near 1 or 0 a value higher or lower before a collapse):",
+        "",
+        "| runs | diagnostic | AUC | dumps before a collapse | dumps at high success |",
+        "|---|---|---|---|---|",
+    ]
+    for label, paths, tags in tables:
+        for tag, (auc, n_before, n_high) in precursor_auc(paths, tags).items():
+            if n_before and n_high:
+                lines.append(f"| {label} | {tag} | {auc:.2f} | {n_before} | {n_high} |")
+    return lines
 
 
 # ----- command line --------------------------------------------------------------------------------
