@@ -5,7 +5,7 @@ Algorithms (``--algos``):
 
 - ``remaster``: ReMASTER with the MTSRNN, hyperparameters from ``hyperparams/remaster.yml``;
 - ``remaster-lstm``: the same with its LSTM core (``policy_kwargs=dict(rnn_type="lstm")``);
-- ``ppo_lstm``: sb3-contrib's RecurrentPPO with the zoo's tuned hyperparameters
+- ``recurrentppo``: sb3-contrib's RecurrentPPO (the zoo's ``ppo_lstm``) with the zoo's tuned hyperparameters
   (``rl_zoo3/hyperparams/ppo_lstm.yml``).
 
 Tasks (``--envs``), each with the velocities masked by rl-zoo3's ``MaskVelocityWrapper``:
@@ -32,7 +32,7 @@ one (a killed run) are dropped and it runs again. The zoo's logs (monitor files,
 model and ``VecNormalize`` statistics) go to ``--log-folder`` (default ``<out dir>/pomdp_logs``).
 
     python benchmarks/pomdp.py --seeds 0 1 2 3 4                 # everything, 5 seeds
-    python benchmarks/pomdp.py --seeds 0 --envs PendulumNoVel-v1 --algos remaster ppo_lstm
+    python benchmarks/pomdp.py --seeds 0 --envs PendulumNoVel-v1 --algos remaster recurrentppo
     python benchmarks/pomdp.py --timesteps-scale 0.01 --seeds 0 --out /tmp/pomdp.csv   # a smoke test
     python benchmarks/pomdp.py --plot [--out CSV] [--png PATH]   # learning curves, mean +- S.E.M.
 
@@ -81,7 +81,7 @@ class Algo:
 ALGOS = {
     "remaster": Algo("remaster"),
     "remaster-lstm": Algo("remaster", {"policy_kwargs": "dict(rnn_type='lstm')"}),
-    "ppo_lstm": Algo("ppo_lstm"),
+    "recurrentppo": Algo("ppo_lstm"),
 }
 
 

@@ -15,6 +15,8 @@ PyTorch throughout, the path before the kernels):
   plain reference (``benchmarks/reference_update.py``) on the same batch shapes, and the floor: the
   matrix products of one update alone;
 - acting time per env step (the policy step, the noise and the bookkeeping in ``_sample_action``);
+- collection without updates per env step, beside SAC's, and the VecEnv step alone: the rest (storing
+  the transition, SB3's loop and callbacks) is what a leaner ``collect_rollouts`` could cut at most;
 - how the update time grows with the sequence length (10, 25, 50) and the level sizes.
 """
 
@@ -102,6 +104,23 @@ def act_us(n_envs: int, repeats: int, cpu_kernels: bool) -> float:
     )
     model.learn(total_timesteps=10 * n_envs)  # sets up _last_obs and the rollout state
     return 1e6 * timed(lambda: model._sample_action(0, None, n_envs), repeats) / n_envs
+
+
+def collection_us(model, steps: int) -> float:
+    """Microseconds per env step of ``learn`` with no update at all (``learning_starts`` beyond the
+    run): acting, the env, storing the transition and SB3's own loop and callbacks."""
+    return 1e6 / training_throughput(model, 200, steps)
+
+
+def env_step_us(n_envs: int, repeats: int) -> float:
+    """The VecEnv's step alone (the DummyVecEnv of Monitor-wrapped envs ``learn`` uses), random actions."""
+    env = make_vec_env(ENV_ID, n_envs=n_envs, seed=0)
+    env.reset()
+    env.action_space.seed(0)
+    actions = np.stack([env.action_space.sample() for _ in range(n_envs)])
+    seconds = timed(lambda: env.step(actions), repeats)
+    env.close()
+    return 1e6 * seconds / n_envs
 
 
 def products_floor_ms(repeats: int, n_seq: int = 16, seq_len: int = 25, sizes=(100, 50), obs_dim: int = 12) -> float:
@@ -217,6 +236,17 @@ def main() -> None:
     report("act_us", act_us(1, 20 * repeats, cpu_kernels=True), "us per env step (1 env)")
     report("act_pytorch_us", act_us(1, 20 * repeats, cpu_kernels=False), "us per env step (1 env, cpu_kernels=False)")
     report("act_us_8_envs", act_us(8, 5 * repeats, cpu_kernels=True), "us per env step (8 envs)")
+
+    # Collection without updates: what ReMASTER's step costs beside SB3 SAC's (MlpPolicy) in the
+    # same loop; the rest of a step beyond acting and the env is storing and SB3's own loop
+    no_updates = dict(learning_starts=10**9, seed=0)
+    collect = collection_us(ReMASTER("MtsrnnPolicy", ENV_ID, **no_updates), steps)
+    report("collect_us", collect, "us per env step (no updates)")
+    sac_collect = collection_us(SAC("MlpPolicy", ENV_ID, **no_updates), steps)
+    report("sac_collect_us", sac_collect, "us per env step (SAC, no updates)")
+    report("env_step_us", env_step_us(1, 20 * repeats), "us per env step (the VecEnv alone)")
+    results["collect_other_us"] = results["collect_us"] - results["act_us"] - results["env_step_us"]
+    print(f"{'collect_other_us':32s} {results['collect_other_us']:10.2f} us (storing, SB3's loop and callbacks)")
 
     # Scaling of the update
     results["update_ms_by_sequence_length"] = {}
