@@ -52,7 +52,6 @@ def update_parts_ms(model, repeats: int) -> dict[str, float]:
     data = model.replay_buffer.sample(batch_size)
     seq_len, n_seq = data.mask.shape
     noise = policy.core.draw_noise(seq_len + 1, 3 * n_seq)
-    training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
 
     def replay():
         return policy.replay(data.observations, data.next_observations, data.initial_states, noise, True)
@@ -60,15 +59,15 @@ def update_parts_ms(model, repeats: int) -> dict[str, float]:
     passes = replay()
     targets = model.targets_from_replay(data, passes)
 
-    def losses(values, means):
-        value_errors = (targets.values - values) ** 2 * data.mask
-        mean_errors = (targets.means - means) ** 2 * data.mask.unsqueeze(-1)
-        return value_errors.mean(), mean_errors.mean()
-
-    def gradients():
-        return policy.loss_gradients(
-            data.observations, data.initial_states, losses, noise=training_noise, level_outputs=passes.training_outputs
-        )
+    def gradients():  # as gradient_step: the losses' gradients in closed form, then the heads and the core by hand
+        values, means = passes.training_values, passes.training_means
+        value_errors = (targets.values - values) * data.mask
+        mean_errors = (targets.means - means) * data.mask.unsqueeze(-1)
+        critic_loss, actor_loss = (value_errors**2).mean(), (mean_errors**2).mean()
+        value_grad, mean_grad = value_errors * (-2.0 / values.numel()), mean_errors * (-2.0 / means.numel())
+        obs, state, outputs = data.observations, data.initial_states, passes.training_outputs
+        grads = policy.gradients_from_heads(obs, state, outputs, means, [value_grad, None], [None, mean_grad])
+        return (critic_loss, actor_loss), grads
 
     _, (critic_grads, actor_grads) = gradients()
     params = policy.trainable_parameters()

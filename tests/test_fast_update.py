@@ -50,6 +50,72 @@ def test_fast_gradients_equal_autograd(policy_kwargs):
             th.testing.assert_close(g_fast, g_ref, rtol=1e-9, atol=1e-11, msg=f"loss {k}, {name}")
 
 
+@pytest.mark.parametrize(
+    "policy_kwargs",
+    [
+        dict(),  # the compiled kernels (on the CPU)
+        dict(cpu_kernels=False),
+        dict(level_sizes=(9, 6, 4), timescales=(1.0, 4.0, 16.0), noise_std=(0.3, 0.0, 0.1)),
+    ],
+)
+def test_gradients_from_heads_equal_autograd(policy_kwargs):
+    """The heads' backward by hand from the losses' gradients with respect to the values and means (in
+    closed form, as ReMASTER.gradient_step gives them) against autograd throughout, in float64: the same
+    gradients and the same Nones (the critic loss does not reach the action head, the actor loss not the
+    value heads), in the order of trainable_parameters() also with a frozen parameter."""
+    th.manual_seed(3)
+    policy = make_policy(policy_kwargs).double()
+    policy.value_heads[0].bias.requires_grad_(False)
+    seq_len, batch, n_levels = 9, 5, policy.core.n_levels
+    obs = th.randn(seq_len, batch, 12, dtype=th.float64)
+    state = tuple(th.randn(batch, size, dtype=th.float64) * 0.5 for size in policy.state_sizes)
+    noise = [th.randn(seq_len, batch, size, dtype=th.float64) for size in policy.core.level_sizes]
+    value_targets = th.randn(n_levels, seq_len, batch, dtype=th.float64)
+    mean_targets = th.rand(seq_len, batch, 2, dtype=th.float64) * 2 - 1
+    mask = (th.rand(seq_len, batch) > 0.3).double()
+
+    def losses(values, means):
+        critic = 1.5 * ((value_targets - values) ** 2 * mask).sum() / values.numel()
+        return critic, 0.5 * ((mean_targets - means) ** 2 * mask.unsqueeze(-1)).sum() / (n_levels * means.numel())
+
+    with th.no_grad():
+        outputs, _ = policy.core(policy.flatten_observations(obs), state, noise=noise)
+        values, means = policy.heads(outputs)
+    value_grad = (value_targets - values) * mask * (-2.0 * 1.5 / values.numel())
+    mean_grad = (mean_targets - means) * mask.unsqueeze(-1) * (-2.0 * 0.5 / (n_levels * means.numel()))
+    by_hand = policy.gradients_from_heads(obs, state, outputs, means, [value_grad, None], [None, mean_grad])
+    _, through_loss_autograd = policy.loss_gradients(obs, state, losses, noise=noise)
+    policy.fast_backward = False
+    _, reference = policy.loss_gradients(obs, state, losses, noise=noise)
+    names = [name for name, p in policy.named_parameters() if p.requires_grad]
+    assert len(names) == len(policy.trainable_parameters()) == len(reference[0]) == len(by_hand[0])
+    for k in range(2):
+        for name, got, alternative, want in zip(names, by_hand[k], through_loss_autograd[k], reference[k]):
+            assert (got is None) == (alternative is None) == (want is None), f"loss {k}, {name}"
+            if want is not None:
+                th.testing.assert_close(got, want, rtol=1e-10, atol=1e-12, msg=f"loss {k}, {name}")
+                th.testing.assert_close(alternative, want, rtol=1e-10, atol=1e-12, msg=f"loss {k}, {name}")
+    assert by_hand[0][names.index("action_head.weight")] is None
+    assert by_hand[1][names.index("value_heads.0.weight")] is None
+
+
+def test_policy_parameter_cache_follows_replaced_parameters():
+    """trainable_parameters() is cached: load_state_dict(assign=True) replaces the Parameter objects, and
+    requires_grad is read on every call."""
+
+    def same(first, second):
+        first, second = list(first), list(second)
+        return len(first) == len(second) and all(a is b for a, b in zip(first, second))
+
+    policy = make_policy(dict(level_sizes=(8, 4)))
+    assert same(policy.trainable_parameters(), policy.parameters())
+    policy.load_state_dict({name: value + 1.0 for name, value in policy.state_dict().items()}, assign=True)
+    assert same(policy.trainable_parameters(), policy.parameters())
+    policy.action_head.bias.requires_grad_(False)
+    assert all(p.requires_grad for p in policy.trainable_parameters())
+    assert len(policy.trainable_parameters()) == len(list(policy.parameters())) - 1
+
+
 def test_fast_update_step_equals_reference_step():
     """A full ReMASTER update (targets, both optimisers) with the fast and the autograd backward."""
     params = []

@@ -240,39 +240,50 @@ class SequenceReplayBuffer(ReplayBuffer):
         ages = start_ages[None, :] + offsets  # (seq_len, n_seq)
         inside = ages < n_stored  # positions not past the write head
         rows = (oldest + np.minimum(ages, n_stored - 1)) % self.buffer_size
+        # Each (row, env) as one index into the arrays' first two axes flattened (one take per array
+        # instead of indexing with two broadcast index arrays)
+        index = rows * self.n_envs + env_indices
+        previous_index = (rows[0] - 1) % self.buffer_size * self.n_envs + env_indices
+
+        def gather(array: np.ndarray, where: np.ndarray = index) -> np.ndarray:
+            return array.reshape(-1, *array.shape[2:]).take(where, axis=0)
+
+        dones, episode_starts = gather(self.dones), gather(self.episode_starts)
         # A position is live if no episode boundary lies before it: a done (time-outs included) on
         # an earlier position, or an episode start after position 0 (an episode cut short without
         # a done, e.g. by an env reset at the start of `learn`).
         boundary = np.zeros(rows.shape, dtype=bool)
-        boundary[1:] = (self.dones[rows[:-1], env_indices] > 0) | self.episode_starts[rows[1:], env_indices]
+        boundary[1:] = (dones[:-1] > 0) | episode_starts[1:]
         ended_before = np.cumsum(boundary, axis=0) > 0
         mask = inside & ~ended_before & (offsets < lengths[None, :])
 
-        start_rows = rows[0]
-        previous_rows = (start_rows - 1) % self.buffer_size
-        starts_episode = self.episode_starts[start_rows, env_indices][:, None]
+        starts_episode = episode_starts[0][:, None]
         initial_states = tuple(
-            np.where(starts_episode, 0.0, storage[previous_rows, env_indices]) for storage in self.rnn_states
+            np.where(starts_episode, 0.0, gather(storage, previous_index)) for storage in self.rnn_states
         )
-        first_step_states = tuple(storage[start_rows, env_indices] for storage in self.rnn_states)
+        first_step_states = tuple(gather(storage, index[0]) for storage in self.rnn_states)
         # The original starts pass B from the stored state after the first step, except in windows
         # at an episode start shorter than L (its "s <= 23" windows, whose pass B starts from zeros)
         stored_next_start = ~(starts_episode[:, 0] & (lengths < seq_len))
 
-        terminal = self.dones[rows, env_indices] * (1.0 - self.timeouts[rows, env_indices])
+        terminal = dones * (1.0 - gather(self.timeouts))
         data = (
-            self._normalize_obs(self.observations[rows, env_indices], env),
-            self.actions[rows, env_indices],
-            self._normalize_obs(self.next_observations[rows, env_indices], env),
+            self._normalize_obs(gather(self.observations), env),
+            gather(self.actions),
+            self._normalize_obs(gather(self.next_observations), env),
             terminal,
-            self._normalize_reward(self.rewards[rows, env_indices], env),
+            self._normalize_reward(gather(self.rewards), env),
             mask,
-            self.behaviour_log_probs[rows, env_indices],
+            gather(self.behaviour_log_probs),
         )
-        tensors = tuple(self.to_torch(np.asarray(array, dtype=np.float32)) for array in data)
+
+        def to_torch(array: np.ndarray, dtype: type = np.float32) -> th.Tensor:
+            # Every array here is a new one: shared on the CPU (from_numpy is the cheapest), copied elsewhere
+            return th.from_numpy(np.asarray(array, dtype=dtype)).to(self.device)
+
         return SequenceReplayBufferSamples(
-            *tensors,
-            initial_states=tuple(self.to_torch(state.astype(np.float32)) for state in initial_states),
-            first_step_states=tuple(self.to_torch(state.astype(np.float32)) for state in first_step_states),
-            stored_next_start=self.to_torch(stored_next_start),
+            *(to_torch(array) for array in data),
+            initial_states=tuple(to_torch(state) for state in initial_states),
+            first_step_states=tuple(to_torch(state) for state in first_step_states),
+            stored_next_start=to_torch(stored_next_start, np.bool_),
         )

@@ -71,6 +71,7 @@ Entry points
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -297,7 +298,7 @@ class MTSRNNLayout:
         """Views of a packed (..., P) array per parameter name, each (..., *shape)."""
         lead = flat.shape[:-1]
         return {
-            name: flat[..., offset : offset + int(np.prod(shape))].reshape(*lead, *shape)
+            name: flat[..., offset : offset + math.prod(shape)].reshape(*lead, *shape)
             for name, (offset, shape) in self.slices.items()
         }
 

@@ -56,7 +56,10 @@ class RMSpropTF(th.optim.Optimizer):
                 if not state:
                     state["square_avg"] = th.full_like(param, group["initial_square_avg"])
                 square_avgs.append(state["square_avg"])
-            th._foreach_mul_(square_avgs, group["alpha"])
+            # The decay as a 0-d tensor: given a Python number, the multi-tensor kernels on the CPU
+            # wrap it into a tensor once per tensor (3x slower here; the same products)
+            decay = th.tensor(group["alpha"], dtype=square_avgs[0].dtype, device=square_avgs[0].device)
+            th._foreach_mul_(square_avgs, decay)
             th._foreach_addcmul_(square_avgs, grads, grads, value=1.0 - group["alpha"])
             roots = th._foreach_add(square_avgs, group["eps"])
             th._foreach_sqrt_(roots)

@@ -410,9 +410,11 @@ class MTSRNN(RecurrentCore):
 
     def _unpack_levels(self, flat: np.ndarray, lead: tuple[int, ...]) -> list[th.Tensor]:
         """The inverse of ``_pack_levels``: per-level views (*lead, n_l)."""
-        count = math.prod(lead)
-        parts = th.from_numpy(flat).split([count * size for size in self.level_sizes])
-        return [part.view(*lead, size) for part, size in zip(parts, self.level_sizes)]
+        count, start, views = math.prod(lead), 0, []
+        for size in self.level_sizes:  # numpy slices, then from_numpy: cheaper than Tensor.split
+            views.append(th.from_numpy(flat[start : start + count * size].reshape(*lead, size)))
+            start += count * size
+        return views
 
     def _forward_with_kernels(
         self, x: th.Tensor, state: RNNState, deterministic: bool, noise: Sequence[th.Tensor | None] | None
@@ -466,8 +468,8 @@ class MTSRNN(RecurrentCore):
         packed_grads = th.cat([g.reshape(n_losses, -1) for g in output_grads], dim=1).to(dtype).numpy()
         grads = np.empty((n_losses, layout.n_params), theta.dtype)
         mtsrnn_backward_kernel(store, packed_grads, theta, layout.dims, self._kernel_leaks, grads, seq_len, batch_size)
-        by_name = layout.unpack(grads)
-        return [th.from_numpy(by_name[name]) for name, _ in self.named_parameters()]
+        # The layout lists the parameters in the order of named_parameters()
+        return [th.from_numpy(view) for view in layout.unpack(grads).values()]
 
     def step_with_kernels(
         self,

@@ -54,6 +54,8 @@ class ReplayOutputs(NamedTuple):
     next_values: th.Tensor  # (n_levels, seq_len, n_seq): V(s_t+1), pass B
     means: th.Tensor  # (seq_len, n_seq, action_dim): policy mean at s_t, pass A
     training_outputs: tuple[th.Tensor, ...] | None  # per level (seq_len, n_seq, size_l): the training pass
+    training_values: th.Tensor | None = None  # (n_levels, seq_len, n_seq): the training pass's values
+    training_means: th.Tensor | None = None  # (seq_len, n_seq, action_dim): and its means
 
 
 class UpdateStats(NamedTuple):

@@ -219,8 +219,9 @@ class ReMASTERPolicy(BasePolicy):
         ones at an episode start included, it starts from the stored state after the window's
         first step (stale, from the network that acted), where ours recomputes that step with the
         current weights.
-        With ``with_training_pass`` a third block runs the window itself, whose level outputs then
-        feed the hand-written backward (``loss_gradients(..., level_outputs=...)``).
+        With ``with_training_pass`` a third block runs the window itself, whose level outputs (and
+        values and means) then feed the hand-written backward (``loss_gradients(...,
+        level_outputs=...)`` or ``gradients_from_heads``).
         With ``next_start_states``, pass B instead starts, where ``next_start_stored`` is True, from
         those states (the stored states after each window's first step) over the next observations:
         the original's pass B.
@@ -251,16 +252,19 @@ class ReMASTERPolicy(BasePolicy):
         block_states = [initial_states, states_b, initial_states][: len(blocks)]
         state = tuple(th.cat(parts, dim=0) for parts in zip(*block_states))
         level_outputs, _ = self.core(x, state, noise=noise)
-        values_all, means_all = self.heads([output[:, : 2 * n_seq] for output in level_outputs])
-        training_outputs = tuple(output[:-1, 2 * n_seq :] for output in level_outputs) if with_training_pass else None
-        next_values = values_all[:, 1:, n_seq:]
+        values_all, means_all = self.heads(level_outputs)  # every block at once (cheaper than slices)
+        next_values = values_all[:, 1:, n_seq : 2 * n_seq]
         if next_start_states is not None:  # V(s_t+1) at step t of a pass started after the first step
-            next_values = th.where(next_start_stored.view(1, 1, n_seq), values_all[:, :-1, n_seq:], next_values)
+            stored = next_start_stored.view(1, 1, n_seq)
+            next_values = th.where(stored, values_all[:, :-1, n_seq : 2 * n_seq], next_values)
+        training = slice(2 * n_seq, None) if with_training_pass else None
         return ReplayOutputs(
             values=values_all[:, :-1, :n_seq],
             next_values=next_values,
             means=means_all[:-1, :n_seq],
-            training_outputs=training_outputs,
+            training_outputs=None if training is None else tuple(output[:-1, training] for output in level_outputs),
+            training_values=None if training is None else values_all[:, :-1, training],
+            training_means=None if training is None else means_all[:-1, training],
         )
 
     @property
@@ -281,9 +285,9 @@ class ReMASTERPolicy(BasePolicy):
         separately, with respect to every trainable parameter (ReMASTER's two optimisers each
         need their own loss's gradient, both from the same pass).
 
-        With ``hand_backward`` the recurrence is differentiated by the core's
-        ``sequence_gradients``, with autograd only for the heads and the losses; otherwise autograd
-        runs throughout (the reference).
+        With ``hand_backward`` autograd differentiates only the losses with respect to the values
+        and means; the heads and the recurrence are differentiated by hand
+        (``gradients_from_heads``). Otherwise autograd runs throughout (the reference).
 
         :param observations: (seq_len, batch, *obs_shape)
         :param state: Initial state of the window.
@@ -294,8 +298,8 @@ class ReMASTERPolicy(BasePolicy):
         :return: The K losses (detached) and, per loss, the gradients in the order of
             ``trainable_parameters()`` (None where a parameter does not affect that loss).
         """
-        params = self.trainable_parameters()
         if not self.hand_backward:
+            params = self.trainable_parameters()
             if level_outputs is not None:
                 raise ValueError("level_outputs can only be given to a policy with hand_backward")
             values, means, _ = self.forward_sequence(observations, state, noise=noise)
@@ -306,36 +310,114 @@ class ReMASTERPolicy(BasePolicy):
             ]
             return [loss.detach() for loss in losses], grads
 
-        x = self.flatten_observations(observations)
-        if level_outputs is None:
-            with th.no_grad():
-                level_outputs, _ = self.core(x, state, noise=noise)
-        # Autograd through the heads and the losses, from the outputs on
-        outputs = [output.detach().requires_grad_() for output in level_outputs]
-        values, means = self.heads(outputs)
+        with th.no_grad():
+            if level_outputs is None:
+                level_outputs, _ = self.core(self.flatten_observations(observations), state, noise=noise)
+            values, means = self.heads(level_outputs)
+        # Autograd through the losses only, from the heads' outputs on
+        values.requires_grad_()
+        means.requires_grad_()
         losses = list(losses_fn(values, means))
-        core_params = list(self.core.parameters())
-        core_index = {id(p): i for i, p in enumerate(core_params)}
-        head_params = [p for p in params if id(p) not in core_index]
-        head_grads, output_grads = [], []
+        value_grads, mean_grads = [], []
         for k, loss in enumerate(losses):
-            grads = th.autograd.grad(loss, head_params + outputs, retain_graph=k < len(losses) - 1, allow_unused=True)
-            head_grads.append(grads[: len(head_params)])
-            output_grads.append(
-                [th.zeros_like(o) if g is None else g for o, g in zip(outputs, grads[len(head_params) :])]
+            value_grad, mean_grad = th.autograd.grad(
+                loss, (values, means), retain_graph=k < len(losses) - 1, allow_unused=True
             )
-        # Then the core's backward through the recurrence; per level: (K, seq_len, batch, size_l)
-        stacked = [th.stack([per_loss[level] for per_loss in output_grads]) for level in range(len(outputs))]
-        core_grads = self.core.sequence_gradients(x, state, level_outputs, stacked)
-        result: list[list[th.Tensor | None]] = []
-        for k in range(len(losses)):
-            by_head = iter(head_grads[k])
-            result.append([core_grads[core_index[id(p)]][k] if id(p) in core_index else next(by_head) for p in params])
-        return [loss.detach() for loss in losses], result
+            value_grads.append(value_grad)
+            mean_grads.append(mean_grad)
+        grads = self.gradients_from_heads(observations, state, level_outputs, means.detach(), value_grads, mean_grads)
+        return [loss.detach() for loss in losses], grads
+
+    @th.no_grad()
+    def gradients_from_heads(
+        self,
+        observations: th.Tensor,
+        state: RNNState,
+        level_outputs: Sequence[th.Tensor],
+        means: th.Tensor,
+        value_grads: Sequence[th.Tensor | None],
+        mean_grads: Sequence[th.Tensor | None],
+    ) -> list[list[th.Tensor | None]]:
+        """
+        The parameter gradients of K losses of a training pass from their gradients with respect
+        to the heads' outputs, all by hand (``hand_backward`` only): through the heads in closed
+        form (the value heads are linear, the mean ``tanh`` of a linear map), then through the
+        recurrence by the core's ``sequence_gradients``. ``loss_gradients`` gets the heads'
+        gradients from autograd; an algorithm that knows them in closed form calls this directly.
+
+        :param observations: (seq_len, batch, *obs_shape) of the pass.
+        :param state: Its initial state.
+        :param level_outputs: The core's outputs of the pass, per level (seq_len, batch, size_l).
+        :param means: Its action means, ``heads(level_outputs)[1]``: (seq_len, batch, action_dim).
+        :param value_grads: Per loss, dLoss_k/dvalues (n_levels, seq_len, batch), or None where the
+            loss does not depend on the values.
+        :param mean_grads: Per loss, dLoss_k/dmeans (seq_len, batch, action_dim), or None where the
+            loss does not depend on the means.
+        :return: Per loss, the gradients in the order of ``trainable_parameters()`` (None where a
+            parameter does not affect that loss).
+        """
+        if not self.hand_backward:
+            raise ValueError("gradients_from_heads needs a policy with hand_backward")
+        params, in_order = self._parameter_list()
+        if not in_order:
+            raise RuntimeError("gradients_from_heads needs parameters(): the core's, the value heads', the action's")
+        n_losses, seq_len, batch_size = len(value_grads), *level_outputs[0].shape[:2]
+        rows = seq_len * batch_size
+        flat_outputs = [output.reshape(rows, -1) for output in level_outputs]
+        # Per level, dLoss_k/dc_l for every loss k: (K, seq_len, batch, size_l)
+        output_grads = [output.new_zeros(n_losses, *output.shape) for output in level_outputs]
+        # Per loss, the heads' gradients in the order of their parameters()
+        head_grads: list[list[th.Tensor | None]] = []
+        for k, (value_grad, mean_grad) in enumerate(zip(value_grads, mean_grads)):
+            grads: list[th.Tensor | None] = []
+            for level, (head, flat_output) in enumerate(zip(self.value_heads, flat_outputs)):
+                if value_grad is None:
+                    grads += [None, None]
+                    continue
+                # value_l = c_l w_l^T + b_l
+                flat_grad = value_grad[level].reshape(1, rows)
+                grads += [flat_grad @ flat_output, flat_grad.sum(1)]
+                output_grads[level][k].addcmul_(value_grad[level].unsqueeze(-1), head.weight)
+            if mean_grad is None:
+                grads += [None, None]
+            else:  # mean = tanh(c_1 W^T + b)
+                pre_grad = (mean_grad * (1.0 - means * means)).reshape(rows, -1)
+                grads += [pre_grad.t() @ flat_outputs[0], pre_grad.sum(0)]
+                output_grads[0][k].view(rows, -1).addmm_(pre_grad, self.action_head.weight)
+            head_grads.append(grads)
+        x = self.flatten_observations(observations)
+        core_grads = self.core.sequence_gradients(x, state, level_outputs, output_grads)
+        return [
+            [grad for param, grad in zip(params, [*(g[k] for g in core_grads), *head_grads[k]]) if param.requires_grad]
+            for k in range(n_losses)
+        ]
 
     def trainable_parameters(self) -> list[th.nn.Parameter]:
         """The parameters both optimisers step (those with ``requires_grad``)."""
-        return [p for p in self.parameters() if p.requires_grad]
+        return [p for p in self._parameter_list()[0] if p.requires_grad]
+
+    def _parameter_list(self) -> tuple[list[th.nn.Parameter], bool]:
+        """
+        ``list(parameters())``, cached (walking the modules costs ~0.1 ms), and whether it is the
+        core's parameters, then the value heads', then the action head's (``gradients_from_heads``
+        relies on it). Looked up again after ``_apply`` or ``load_state_dict``, which may replace
+        the Parameter objects (a Parameter assigned directly is not seen, as in ``MTSRNN._kernel_theta``).
+        """
+        cache = getattr(self, "_parameter_list_cache", None)
+        if cache is None:
+            params = list(self.parameters())
+            by_module = [*self.core.parameters(), *self.value_heads.parameters(), *self.action_head.parameters()]
+            in_order = len(params) == len(by_module) and all(a is b for a, b in zip(params, by_module))
+            cache = self._parameter_list_cache = (params, in_order)
+        return cache
+
+    def _apply(self, fn, recurse=True):  # type: ignore[override]
+        self._parameter_list_cache = None
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:  # type: ignore[override]
+        self._parameter_list_cache = None
+        super()._load_from_state_dict(*args, **kwargs)
 
     def forward(
         self, observation: th.Tensor, state: RNNState, episode_starts: th.Tensor, deterministic: bool = False

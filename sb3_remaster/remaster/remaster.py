@@ -517,7 +517,7 @@ class ReMASTER(OffPolicyAlgorithm):
             stats.append(self.gradient_step(data))
             self._n_updates += 1
         # Means over this call's gradient steps; each TensorBoard dump holds the last call's
-        mean = UpdateStats(*(th.stack(values).mean(0) for values in zip(*stats)))
+        mean = stats[0] if len(stats) == 1 else UpdateStats(*(th.stack(values).mean(0) for values in zip(*stats)))
         record = self.logger.record
         record("train/n_updates", self._n_updates, exclude="tensorboard")
         record("train/critic_loss", mean.critic_loss.item())
@@ -612,8 +612,7 @@ class ReMASTER(OffPolicyAlgorithm):
         n_levels = len(self.level_gammas)
         # Fresh neuronal noise for the three passes (targets A and B, training), drawn at once
         noise = policy.core.draw_noise(seq_len + 1, 3 * n_seq, self.device)
-        training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
-        training_outputs = None
+        replay = None
         if policy.hand_backward and self.target_policy is None:
             # The training pass joins the target passes in one batched no-grad pass
             replay = policy.replay(
@@ -625,7 +624,6 @@ class ReMASTER(OffPolicyAlgorithm):
                 **self._pass_b_start(data),
             )
             targets = self.targets_from_replay(data, replay)
-            training_outputs = replay.training_outputs
         else:
             targets = self.compute_targets(data, [None if n is None else n[:, : 2 * n_seq] for n in noise])
 
@@ -648,10 +646,28 @@ class ReMASTER(OffPolicyAlgorithm):
                 diagnostics["actor_target_distance"] = distance.sum() / (n_live * means.shape[-1])
             return critic_loss, actor_loss
 
-        (critic_loss, actor_loss), (critic_grads, actor_grads) = policy.loss_gradients(
-            data.observations, data.initial_states, losses, noise=training_noise, level_outputs=training_outputs
-        )
-        if not bool(th.isfinite(critic_loss) & th.isfinite(actor_loss)):
+        if replay is not None:
+            # The training pass's heads ran in the replay; the losses' gradients with respect to its
+            # values and means in closed form, then the heads' and the recurrence's by hand
+            values, means = replay.training_values, replay.training_means
+            with th.no_grad():
+                critic_loss, actor_loss = losses(values, means)
+                value_grad = (targets.values - values) * mask * (-2.0 * self.critic_loss_scale / values.numel())
+                mean_grad = (targets.means - means) * live * (-2.0 * self.actor_loss_scale / (n_levels * means.numel()))
+            critic_grads, actor_grads = policy.gradients_from_heads(
+                data.observations,
+                data.initial_states,
+                replay.training_outputs,
+                means,
+                [value_grad, None],
+                [None, mean_grad],
+            )
+        else:
+            training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
+            (critic_loss, actor_loss), (critic_grads, actor_grads) = policy.loss_gradients(
+                data.observations, data.initial_states, losses, noise=training_noise
+            )
+        if not (math.isfinite(critic_loss.item()) and math.isfinite(actor_loss.item())):
             raise RuntimeError(
                 f"ReMASTER stopped: non-finite loss (critic_loss={critic_loss.item()}, actor_loss="
                 f"{actor_loss.item()}) at update {self._n_updates}; the weights were not changed"
@@ -665,9 +681,10 @@ class ReMASTER(OffPolicyAlgorithm):
             if self.max_grad_norm < math.inf:  # clip_grad_norm_ returns the norm before clipping
                 grad_norms.append(th.nn.utils.clip_grad_norm_(params, self.max_grad_norm))
             else:
-                grad_norms.append(th.nn.utils.get_total_norm([grad for grad in grads if grad is not None]))
+                grad_norms.append(total_norm([grad for grad in grads if grad is not None]))
             optimizer.step()
-        policy.zero_grad(set_to_none=True)
+        for param in params:
+            param.grad = None
         if self.target_policy is not None:
             polyak_update(policy.parameters(), self.target_policy.parameters(), self.target_tau)
 
@@ -937,6 +954,19 @@ class ReMASTER(OffPolicyAlgorithm):
         if self.target_policy is not None:
             state_dicts.append("target_policy")
         return state_dicts, []
+
+
+def total_norm(tensors: Sequence[th.Tensor]) -> th.Tensor:
+    """
+    The L2 norm of all the tensors together, as ``th.nn.utils.get_total_norm`` computes it (the
+    same operations), without its grouping by device and dtype: all on one device, in one dtype.
+
+    :param tensors: The tensors, e.g. a loss's gradients.
+    :return: A 0-d tensor (0 for no tensors).
+    """
+    if not tensors:
+        return th.zeros(())
+    return th.linalg.vector_norm(th.stack(th._foreach_norm(tensors)))
 
 
 def gaussian_log_prob(deviation: Any, std: float) -> Any:
