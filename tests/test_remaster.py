@@ -12,6 +12,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
 from sb3_remaster import ReMASTER, SequenceReplayBuffer
+from sb3_remaster.remaster import NonFiniteLossError
 
 SMALL = dict(learning_starts=64, buffer_size=4000, sequence_length=8, batch_size=4)
 CORES = {
@@ -224,8 +225,10 @@ def test_nan_loss_stops_before_weights_change():
     model.learn(total_timesteps=100)
     before = th.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone()
     model.replay_buffer.rewards[:] = np.nan
-    with pytest.raises(RuntimeError, match="non-finite loss"):
+    # A ValueError, which rl-zoo3's Optuna objective prunes instead of ending the study
+    with pytest.raises(ValueError, match="non-finite loss") as raised:
         model.train(gradient_steps=1, batch_size=4)
+    assert isinstance(raised.value, NonFiniteLossError)
     assert th.equal(before, th.nn.utils.parameters_to_vector(model.policy.parameters()))
 
 

@@ -1,4 +1,4 @@
 from sb3_remaster.remaster.policies import MtsrnnPolicy, ReMASTERPolicy
-from sb3_remaster.remaster.remaster import ReMASTER
+from sb3_remaster.remaster.remaster import NonFiniteLossError, ReMASTER
 
-__all__ = ["MtsrnnPolicy", "ReMASTER", "ReMASTERPolicy"]
+__all__ = ["MtsrnnPolicy", "NonFiniteLossError", "ReMASTER", "ReMASTERPolicy"]

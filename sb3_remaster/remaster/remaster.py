@@ -35,6 +35,12 @@ SelfReMASTER = TypeVar("SelfReMASTER", bound="ReMASTER")
 PAPER_PHASE1_EPISODES = 12_000
 
 
+class NonFiniteLossError(ValueError):
+    """An update's loss is not finite; the weights are left as they were. A ``ValueError``, as
+    torch's distributions raise for NaN parameters, so that rl-zoo3's Optuna objective prunes such
+    a trial (it prunes on ``ValueError`` and ``AssertionError``) instead of ending the study."""
+
+
 class EpisodeProgressBar(ProgressBarCallback):
     """SB3's progress bar, counting episodes instead of steps (for episode budgets)."""
 
@@ -668,7 +674,7 @@ class ReMASTER(OffPolicyAlgorithm):
                 data.observations, data.initial_states, losses, noise=training_noise
             )
         if not (math.isfinite(critic_loss.item()) and math.isfinite(actor_loss.item())):
-            raise RuntimeError(
+            raise NonFiniteLossError(
                 f"ReMASTER stopped: non-finite loss (critic_loss={critic_loss.item()}, actor_loss="
                 f"{actor_loss.item()}) at update {self._n_updates}; the weights were not changed"
             )
