@@ -331,6 +331,32 @@ def test_acting_with_the_step_kernel_follows_the_weights():
     np.testing.assert_allclose(acted(kernel_policy), acted(torch_policy), atol=1e-5)
 
 
+def test_the_step_kernels_state_is_a_sequence_of_tensors_over_one_array():
+    """The state the step kernel returns: the sequence of its tensors (made on first access), whose
+    numpy views ``state_arrays`` gives; a copy or a pickle is a plain tuple; passed back as it is, as
+    a tuple of its tensors or as a copy, the next step is the same."""
+    import copy
+    import pickle
+
+    from sb3_remaster.common.recurrent_cores import state_arrays
+
+    _, policy = paired_policies(dict(level_sizes=(8, 4)), dtype=th.float32)
+    policy.core.noise_multiplier = 0.0
+    obs = np.random.default_rng(0).standard_normal((2, 12)).astype(np.float32)
+    _, state = policy.act_with_kernels(obs, policy.initial_state(2), np.array([True, False]))
+    assert len(state) == 4 and [tuple(tensor.shape) for tensor in state] == [(2, 8), (2, 8), (2, 4), (2, 4)]
+    for tensor, array in zip(state, state_arrays(state)):
+        assert np.shares_memory(tensor.numpy(), array) and np.array_equal(tensor.numpy(), array)
+    for other in (copy.deepcopy(state), pickle.loads(pickle.dumps(state))):
+        assert type(other) is tuple and all(th.equal(a, b) for a, b in zip(other, state))
+    no_starts = np.zeros(2, dtype=bool)
+    steps = [policy.act_with_kernels(obs, s, no_starts) for s in (state, tuple(state), copy.deepcopy(state))]
+    for means, new_state in steps[1:]:
+        assert means.tobytes() == steps[0][0].tobytes()
+        assert all(th.equal(a, b) for a, b in zip(new_state, steps[0][1]))
+    assert not any(th.equal(a, b) for a, b in zip(steps[0][1], state))  # it stepped
+
+
 def test_runs_acting_on_the_step_kernel_are_deterministic():
     """Two runs with the same seed (acting on the step kernel, updates on the kernels) fill the same buffer."""
     buffers = []
@@ -362,3 +388,160 @@ def test_replaced_parameters_are_seen_by_both_paths(kernels):
     fresh.load_state_dict(shifted)
     with th.no_grad():
         th.testing.assert_close(core(x, state, deterministic=True)[0][0], fresh(x, state, deterministic=True)[0][0])
+
+
+# ----- the LSTM core on the compiled CPU kernels ------------------------------------------------------
+LSTM_KWARGS = dict(rnn_type="lstm", level_sizes=(11,))
+
+
+def shaken(policy):
+    """Random weights (not the initial ones: the LSTM's heads start at zero), bias_ih_l0 included."""
+    with th.no_grad():
+        for p in policy.parameters():
+            p.add_(0.3 * th.randn_like(p))
+    return policy
+
+
+@pytest.mark.parametrize("dtype, rtol", [(th.float64, 1e-9), (th.float32, 2e-4)])
+def test_lstm_kernels_give_autograds_replay_and_gradients(dtype, rtol):
+    """The LSTM on the kernels (replay with the training pass, then the hand-written backward from the
+    training block of that pass, or from a pass of its own) against nn.LSTM and autograd."""
+    th.manual_seed(7)
+    torch_policy, kernel_policy = paired_policies(LSTM_KWARGS, dtype=dtype)
+    kernel_policy.load_state_dict(shaken(torch_policy).state_dict())
+    assert kernel_policy.hand_backward and not torch_policy.hand_backward
+    seq_len, n_seq = 7, 5
+    obs, next_obs = th.randn(seq_len, n_seq, 12, dtype=dtype), th.randn(seq_len, n_seq, 12, dtype=dtype)
+    state = tuple(th.randn(n_seq, size, dtype=dtype) * 0.5 for size in torch_policy.state_sizes)
+    replays = [p.replay(obs, next_obs, state, with_training_pass=True) for p in (torch_policy, kernel_policy)]
+    for a, b in zip(replays[0], replays[1]):
+        if a is not None:
+            for a_part, b_part in zip(*((a, b) if isinstance(a, tuple) else ((a,), (b,)))):
+                th.testing.assert_close(b_part, a_part, rtol=rtol, atol=rtol * 1e-2)
+    value_weights = th.randn(1, seq_len, n_seq, dtype=dtype)
+
+    def losses(values, means):
+        return (values * value_weights).pow(2).sum(), means.pow(2).sum()
+
+    _, reference = torch_policy.loss_gradients(obs, state, losses)
+    core = kernel_policy.core
+    from_replay = kernel_policy.loss_gradients(obs, state, losses, level_outputs=replays[1].training_outputs)[1]
+    own_pass = kernel_policy.loss_gradients(obs, state, losses)[1]  # a kernel forward of the window itself
+    del core._kernel_last_forward  # no forward to take the gates from: the backward runs it again
+    again = kernel_policy.loss_gradients(obs, state, losses, level_outputs=replays[1].training_outputs)[1]
+    for got in (from_replay, own_pass, again):
+        for k in range(2):
+            assert len(got[k]) == len(reference[k]) == len(kernel_policy.trainable_parameters())
+            for g_kernel, g_torch in zip(got[k], reference[k]):
+                assert (g_kernel is None) == (g_torch is None)
+                if g_torch is not None:
+                    th.testing.assert_close(g_kernel, g_torch, rtol=rtol, atol=rtol * 1e-2)
+    if dtype == th.float64:  # in float64: the same to rounding
+        flat = th.cat([g.reshape(-1) for g in from_replay[0] if g is not None])
+        want = th.cat([g.reshape(-1) for g in reference[0] if g is not None])
+        assert float((flat - want).norm() / want.norm()) < 1e-12
+
+
+def test_lstm_sequence_gradients_find_the_block_of_the_last_forward():
+    """A block of the last kernel forward (some steps of some columns) gives its gates from that
+    forward: the same gradients as a forward of the block's own; the caller's arrays are left alone."""
+    th.manual_seed(8)
+    core = shaken(make_policy({**LSTM_KWARGS, "cpu_kernels": True})).core.double()
+    x = th.randn(9, 6, 12, dtype=th.float64)
+    state = tuple(th.randn(6, 11, dtype=th.float64) for _ in range(2))
+    with th.no_grad():
+        (h_all,), _ = core(x, state)
+        c_all = th.from_numpy(core._kernel_last_forward[2])
+    steps, columns = slice(2, 7), slice(1, 4)
+    block = h_all[steps, columns]
+    block_state = (h_all[1, columns], c_all[1, columns])
+    assert core._last_forward_arrays(block) is not None and core._last_forward_arrays(block.clone()) is None
+    output_grads = [th.randn(2, 5, 3, 11, dtype=th.float64)]
+    copy = output_grads[0].clone()
+    found = core.sequence_gradients(x[steps, columns], block_state, (block,), output_grads)
+    fresh = core.sequence_gradients(x[steps, columns], block_state, (block.clone(),), output_grads)
+    assert th.equal(output_grads[0], copy)
+    assert [g.shape[1:] for g in found] == [p.shape for p in core.parameters()]
+    for a, b in zip(found, fresh):
+        th.testing.assert_close(a, b, rtol=1e-13, atol=1e-15)
+    # against autograd
+    lstm = core.lstm
+    with th.enable_grad():
+        (h,), _ = core(x[steps, columns], block_state)
+        trained = (lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_hh_l0)
+        grads = th.autograd.grad((h * output_grads[0][1]).sum(), trained)
+    # bias_ih_l0 is frozen: its gradient is bias_hh_l0's (the two are one bias)
+    for name, got, want in zip(["weight_ih", "weight_hh", "bias_ih", "bias_hh"], found, [*grads, grads[2]]):
+        th.testing.assert_close(got[1], want, rtol=1e-10, atol=1e-12, msg=name)
+
+
+def test_lstm_without_kernels_stays_in_pytorch():
+    """cpu_kernels=False: nn.LSTM and autograd throughout, no hand-written backward."""
+    policy = make_policy({**LSTM_KWARGS, "cpu_kernels": False})
+    assert not policy.hand_backward and not policy.core.has_sequence_gradients
+    with th.no_grad():
+        policy.core(th.randn(5, 3, 12), policy.initial_state(3))
+    assert "_kernel_last_forward" not in policy.core.__dict__
+    with pytest.raises(NotImplementedError):
+        policy.core.sequence_gradients(th.randn(2, 1, 12), policy.initial_state(1), [th.zeros(2, 1, 11)],
+                                       [th.zeros(1, 2, 1, 11)])
+    assert make_policy(LSTM_KWARGS).hand_backward  # on the CPU by default
+
+
+@pytest.mark.parametrize("dtype, rtol", [(th.float64, 1e-9), (th.float32, 2e-4)])
+def test_lstm_kernels_give_autograds_update(dtype, rtol):
+    """Whole LSTM updates (the fast path: one batched replay with the training pass, the backward by
+    hand) against the autograd path, on the same batches."""
+    models = []
+    for kernels in (False, True):
+        model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=50, buffer_size=2000, batch_size=4,
+                         seed=0, policy_kwargs=dict(cpu_kernels=kernels, rnn_type="lstm", level_sizes=(12,)))
+        model.learn(total_timesteps=120)
+        model.policy.to(dtype)
+        models.append(model)
+    assert models[1].policy.hand_backward and not models[0].policy.hand_backward
+    models[1].policy.load_state_dict(shaken(models[0].policy).state_dict())
+    flat = th.nn.utils.parameters_to_vector
+    for step in range(3):
+        np.random.seed(step)
+        data = models[0].replay_buffer.sample(4)
+        data = data._replace(**{name: getattr(data, name).to(dtype) for name in ("observations", "actions",
+                                "next_observations", "dones", "rewards", "mask", "behaviour_log_probs")},
+                             initial_states=tuple(s.to(dtype) for s in data.initial_states))
+        before = flat(models[0].policy.parameters()).detach().clone()
+        for model in models:
+            model.gradient_step(data)
+        reference = flat(models[0].policy.parameters()).detach()
+        got = flat(models[1].policy.parameters()).detach()
+        th.testing.assert_close(got, reference, rtol=rtol, atol=rtol * 1e-2)
+        if dtype == th.float64:  # the updates themselves, not only the weights
+            want = reference - before
+            assert float((got - before - want).norm() / want.norm()) < 1e-6
+
+
+def test_seeded_lstm_runs_on_the_kernels_are_deterministic():
+    weights = []
+    for _ in range(2):
+        model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=60, buffer_size=1000, batch_size=4,
+                         seed=3, policy_kwargs=dict(rnn_type="lstm", level_sizes=(12,)))
+        assert model.policy.hand_backward
+        model.learn(total_timesteps=200)
+        assert model._n_updates > 0 and "_kernel_last_forward" in model.policy.core.__dict__
+        weights.append(th.nn.utils.parameters_to_vector(model.policy.parameters()).detach())
+    assert th.equal(weights[0], weights[1])
+
+
+def test_lstm_kernel_cache_is_not_copied():
+    """The last forward's arrays are a cache: a deep copy or a pickle leaves them out, and works."""
+    import copy
+    import pickle
+
+    core = make_policy({**LSTM_KWARGS, "cpu_kernels": True}).core
+    x, state = th.randn(4, 2, 12), core.initial_state(2)
+    with th.no_grad():
+        want = core(x, state)[0][0]
+    assert "_kernel_last_forward" in core.__dict__
+    for clone in (copy.deepcopy(core), pickle.loads(pickle.dumps(core))):
+        assert "_kernel_last_forward" not in clone.__dict__
+        with th.no_grad():
+            th.testing.assert_close(clone(x, state)[0][0], want, rtol=0, atol=0)

@@ -403,6 +403,84 @@ def test_out_of_bounds_actions_are_logged():
     assert logged is not None and 0.2 < logged <= 1.0
 
 
+class BoxActionEnv(gym.Env):
+    """Random observations of 4 numbers; a Box action of ``action_dim`` components with uneven bounds."""
+
+    def __init__(self, action_dim: int) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+        low = -np.linspace(0.5, 2.0, action_dim, dtype=np.float32)
+        self.action_space = gym.spaces.Box(low, low + np.float32(3.0), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, bool(self.np_random.random() < 0.1), {}
+
+
+@pytest.mark.parametrize("action_dim", [1, 2, 3, 9])
+@pytest.mark.parametrize("n_envs", [1, 3])
+def test_compiled_exploration_is_the_numpy_exploration(action_dim, n_envs):
+    """On the CPU kernels the exploration is one compiled call (``_explore_with_kernels``): bit for bit
+    ``_explore``'s OU noise, actions, behaviour log-densities and counts of actions out of bounds, at
+    restarts, at the clip (also at amplitude 0, whose clip bounds are zeros) and beyond the bounds."""
+    from copy import deepcopy
+
+    model = small_model(env=DummyVecEnv([lambda: BoxActionEnv(action_dim)] * n_envs), ou_clip=0.5)
+    ou = model._ou_noise
+    rng = np.random.default_rng(action_dim)
+    for step in range(15):
+        means = np.tanh(2.0 * rng.standard_normal((n_envs, action_dim))).astype(np.float32)
+        starts = rng.random(n_envs) < 0.3
+        amplitude = (0.8, 0.0, 2.5)[step % 3]
+        before = (ou.noise, deepcopy(ou.rng), model._out_of_bounds.copy())
+        results = []
+        for explore, policy_means in ((model._explore_with_kernels, means), (model._explore, means.astype(np.float64))):
+            ou.noise, ou.rng, model._out_of_bounds = before[0], deepcopy(before[1]), before[2].copy()
+            action, scaled = explore(policy_means, starts, amplitude)
+            results.append((action, scaled, model._behaviour_log_prob, ou.noise, model._out_of_bounds))
+        for compiled, numpy_ in zip(*results):
+            assert compiled.dtype == numpy_.dtype and compiled.shape == numpy_.shape
+            assert compiled.tobytes() == numpy_.tobytes()
+    assert 0 < model._out_of_bounds[0] < model._out_of_bounds[1] == 15 * n_envs * action_dim
+
+
+def test_runs_with_the_compiled_exploration_are_the_numpy_runs(monkeypatch):
+    """A seeded run on the CPU kernels stores the same steps with the compiled exploration as with
+    ``_explore`` (the numpy code of ``cpu_kernels=False``)."""
+    buffers = []
+    for compiled in (True, False):
+        model = small_model(n_envs=2)
+        if not compiled:
+            monkeypatch.setattr(model, "_explore_with_kernels", lambda *args: None)
+        model.learn(total_timesteps=300)
+        assert ("_exploration_cache" in model.__dict__) == compiled
+        states = model.acting_inputs.states
+        assert type(states) is tuple and [tuple(t.shape) for t in states] == [(2, 12), (2, 12), (2, 6), (2, 6)]
+        buffers.append(model.replay_buffer)
+    first, second = buffers
+    for name in ("observations", "actions", "rewards", "episode_starts", "behaviour_log_probs"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(second, name), err_msg=name)
+    for a, b in zip(first.rnn_states, second.rnn_states):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_noise_levels_follow_their_inputs():
+    """The noise levels, cached between the steps of an episode, change with the schedule's inputs."""
+    model = small_model(action_noise_decay=0.5, neuronal_noise_decay=0.25)
+    assert model._apply_noise_schedules() == pytest.approx(0.85)
+    model._episode_num = 2
+    assert model._apply_noise_schedules() == pytest.approx(0.75 * math.exp(-1.0) + 0.1)
+    assert model.policy.core.noise_multiplier == pytest.approx(math.exp(-0.5))
+    model.action_noise_floor = 0.3
+    assert model._apply_noise_schedules() == pytest.approx(0.75 * math.exp(-1.0) + 0.3)
+    model.restart_schedules(action_noise_decay=lambda progress: 0.5)
+    model.policy.core.noise_multiplier = 0.0  # set from outside: the next step puts it back
+    assert model._apply_noise_schedules() == pytest.approx(0.75 * 0.5 + 0.3)
+    assert model.policy.core.noise_multiplier == 1.0 == model.neuronal_noise_multiplier
+
+
 def test_pass_b_from_stored_state_is_the_originals_pass_b():
     model = small_model(policy_kwargs=dict(noise_std=0.0), pass_b_from_stored_state=True)
     model.learn(total_timesteps=300)

@@ -124,6 +124,26 @@ def test_a_run_stopped_and_resumed_writes_the_uninterrupted_episode_log(tmp_path
         assert all(th.equal(ours[key], theirs[key]) for key in theirs), ours_path.name
 
 
+def test_an_lstm_run_on_the_kernels_stopped_and_resumed_is_the_same_run(tmp_path):
+    """The LSTM variant (updates on the CPU kernels, the hand-written backward) resumes exactly too."""
+    overrides = {**TINY, "policy.level_sizes": [8]}
+    reference = run_experiment("lstm", 0, tmp_path / "A", protocol=PROTOCOL, overrides=overrides)
+    assert reference.status == "finished"
+    log = read_episode_log(reference.run_dir / "episodes.csv")
+    stop = int(log["timesteps"][3]) + 5
+    first = run_experiment("lstm", 0, tmp_path / "B", protocol=PROTOCOL, overrides=overrides, handle_signals=True,
+                           checkpoint_minutes=60, callbacks=lambda model, phase: [_SignalAt([stop])])
+    assert first.status == "interrupted"
+    second = run_experiment("lstm", 0, tmp_path / "B", protocol=PROTOCOL, overrides=overrides)
+    assert second.status == "finished"
+    assert _rows(second.run_dir) == _rows(reference.run_dir)
+    ours, theirs = _weights(RunDir(second.run_dir).final_model), _weights(RunDir(reference.run_dir).final_model)
+    assert any(key.startswith("core.lstm") for key in theirs)
+    assert all(th.equal(ours[key], theirs[key]) for key in theirs)
+    model = ReMASTER.load(RunDir(second.run_dir).final_model)
+    assert model.policy.hand_backward and model.policy.core.kernels is None
+
+
 def test_a_checkpoint_without_collection_state_resumes_as_before(tmp_path, uninterrupted):
     """A checkpoint of an earlier version (no collection.pkl, no recent_success) still resumes: from
     its step, with new seeds, so the episodes after it are a valid continuation, not the same."""

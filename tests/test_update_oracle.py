@@ -544,7 +544,8 @@ STEP_CASES = {
     "mtsrnn-autograd-singlev-gammas": dict(single_value=True, gamma=(0.5, 0.9), **AUTOGRAD),
     "mtsrnn-fast-target-net-clip": dict(target_tau=0.3, actor_target_clip=0.6),
     "mtsrnn-fast-grad-clip": dict(max_grad_norm=1.0),  # clips the critic gradient (norm ~2), not the actor
-    "lstm": dict(rnn_type="lstm"),
+    "lstm": dict(rnn_type="lstm"),  # on the CPU kernels, the hand-written backward
+    "lstm-pytorch": dict(rnn_type="lstm", policy_kwargs=dict(cpu_kernels=False)),  # nn.LSTM and autograd
 }
 if "first_step_states" in SequenceReplayBufferSamples._fields:  # the original's pass B, where there is one
     STEP_CASES["mtsrnn-fast-original-pass-b"] = dict(pass_b_from_stored_state=True)
@@ -605,6 +606,7 @@ def test_train_matches_oracle(case):
         assert not th.allclose(model.target_policy.action_head.weight, model.policy.action_head.weight)
     if "lstm" in case:
         assert th.equal(model.policy.core.lstm.bias_ih_l0, before["core.lstm.bias_ih_l0"])
+        assert model.policy.hand_backward == (case == "lstm")  # the kernels' backward, or autograd
     logged = model.logger.name_to_value
     for key in ("critic_loss", "actor_loss", "rho_mean", "rho_clipped_fraction", "critic_grad_norm"):
         want = float(th.stack([s[key] for s in stats]).mean())
@@ -613,7 +615,7 @@ def test_train_matches_oracle(case):
         assert logged[f"train/value_loss_level_{level + 1}"] == pytest.approx(want, rel=1e-10)
 
 
-@pytest.mark.parametrize("case", ["mtsrnn-fast", "mtsrnn-autograd", "lstm"])
+@pytest.mark.parametrize("case", ["mtsrnn-fast", "mtsrnn-autograd", "lstm", "lstm-pytorch"])
 def test_gradient_step_matches_oracle(case):
     """The per-update entry point on its own, at the optimisers' current rates (set here as
     ``train`` sets them), and every statistic it returns; with two different global seeds, for

@@ -65,6 +65,8 @@ Entry points
   (they pack on every call: for tests and reading, not for speed);
 - :func:`mtsrnn_step_kernel` (compiled) and :class:`MTSRNNStepper`: one acting step for a batch of
   envs, the state in place, with the action head;
+- :func:`ou_exploration_kernel` (compiled): the exploration of ReMASTER's acting step on the means
+  (the OU noise, the executed action, its behaviour log-density, the action unscaled to the bounds);
 - :func:`lstm_forward_kernel`, :func:`lstm_backward_kernel` (compiled), :func:`lstm_forward`,
   :func:`lstm_backward`.
 """
@@ -810,6 +812,63 @@ def seed_step_noise(seed):
     np.random.seed(seed)
 
 
+# ----- exploration of an acting step (ReMASTER) ------------------------------------------------------
+@njit(**_JIT)
+def _clip_like_numpy(x, low, high):
+    # np.clip's rule for floats, down to the sign of a zero bound: a NaN or a tie passes through
+    if x < low:
+        return low
+    if x > high:
+        return high
+    return x
+
+
+@njit(**_JIT)
+def ou_exploration_kernel(means, xi, noise, starts, coefs, low, span, out, log_probs, counts):
+    """
+    The exploration of one acting step on the policy's means, the same operations in the same order
+    as ReMASTER's numpy code (so bit for bit the same): the OU step of ``AnnealedOUNoise.__call__``,
+    the executed action ``means + noise``, ``gaussian_log_prob`` of the noise and
+    ``BasePolicy.unscale_action``. All float arrays float64 but ``means`` (float32 or float64).
+
+    :param means: (B, A) policy means. :param xi: (B, A) the OU process's standard-normal draws.
+    :param noise: (B, A) the OU noise before the step. :param starts: (B,) bool, True: restart.
+    :param coefs: (6,): 1 - theta, scale * sqrt(2 theta), clip * scale, scale, the log-density's
+        std and its normalisation A * log(std).
+    :param low: (A,) action low bound. :param span: (A,) ``high - low`` (in the space's dtype).
+    :param out: (4, B, A) out: the OU noise after the step, the executed action, the log-density's
+        terms ``-0.5 * (noise / std) ** 2`` and the action unscaled to the bounds.
+    :param log_probs: (B,) out: the log-density, only for A <= 2: numpy sums more terms in an
+        order of its own (pairwise, from -0.0 in numpy 2), which the caller leaves to numpy.
+    :param counts: (2,) int64, in place: adds the action components outside [-1, 1] and all of them.
+    """
+    B, A = xi.shape
+    decay, kick, bound, scale, std, log_norm = coefs[0], coefs[1], coefs[2], coefs[3], coefs[4], coefs[5]
+    new_noise, scaled, terms, actions = out[0], out[1], out[2], out[3]
+    outside = 0
+    for b in range(B):
+        total = -0.0
+        for a in range(A):
+            if starts[b]:
+                n = scale * xi[b, a]
+            else:
+                n = _clip_like_numpy(decay * noise[b, a] + kick * xi[b, a], -bound, bound)
+            new_noise[b, a] = n
+            s = np.float64(means[b, a]) + n
+            scaled[b, a] = s
+            if abs(s) > 1.0:
+                outside += 1
+            d = n / std
+            term = -0.5 * (d * d)
+            terms[b, a] = term
+            total += term
+            actions[b, a] = low[a] + 0.5 * (s + 1.0) * span[a]
+        if A <= 2:
+            log_probs[b] = total - log_norm
+    counts[0] += outside
+    counts[1] += B * A
+
+
 # ----- MTSRNN: Python entry points --------------------------------------------------------------------
 def _as(array, dtype=None) -> np.ndarray:
     if hasattr(array, "detach"):
@@ -1169,66 +1228,63 @@ def lstm_backward_kernel(x, h0, c0, out_h, out_c, gates, output_grads, weight_hh
     scal[0] = 1.0
     coef = np.ones(1, dtype)
     one = coef[0]
-    g_all = np.empty((4, K, T * M), dtype)  # dLoss/d(pre-activation gate g), loss k, every step
-    g_step = np.empty((4, R * H), dtype)  # the same at this step, the K losses stacked
-    pend = np.empty(R * H, dtype)  # dLoss/dh(t)
-    dc = np.zeros(R * H, dtype)  # dLoss/dc(t) carried from t + 1
-    tc = np.empty(M, dtype)
-    dcn = np.empty(M, dtype)
+    G = 4 * H
+    # dLoss/d(pre-activation gates) per loss, row (t, b), the gates side by side (i, f, g, o), so that
+    # every product below is one BLAS call over all four gates
+    g_all = np.empty((K, T * B, G), dtype)
+    g_step = np.empty((R, G), dtype)  # the same at this step, the K losses stacked (rows k * B + b)
+    pend = np.empty((R, H), dtype)  # dLoss/dh(t)
+    dc = np.zeros((R, H), dtype)  # dLoss/dc(t) carried from t + 1
+    tc = np.empty((B, H), dtype)
+    dcn = np.empty(H, dtype)
     for k in range(K):
-        _copy(pend[k * M : (k + 1) * M], output_grads[k, T - 1].reshape(M))
+        _copy(pend[k * B : (k + 1) * B].reshape(M), output_grads[k, T - 1].reshape(M))
     for t in range(T - 1, -1, -1):
-        cp = (c0 if t == 0 else out_c[t - 1]).reshape(M)
-        c = out_c[t].reshape(M)
-        gi = gates[0, t].reshape(M)
-        gf = gates[1, t].reshape(M)
-        gg = gates[2, t].reshape(M)
-        go = gates[3, t].reshape(M)
-        for i in range(M):
-            tc[i] = _tanh(c[i])
+        cp = c0 if t == 0 else out_c[t - 1]
+        for b in range(B):
+            cb = out_c[t, b]
+            tb = tc[b]
+            for i in range(H):
+                tb[i] = _tanh(cb[i])
         for k in range(K):
-            dh = pend[k * M : (k + 1) * M]
-            dck = dc[k * M : (k + 1) * M]
-            ri = g_step[0, k * M : (k + 1) * M]
-            rf = g_step[1, k * M : (k + 1) * M]
-            rg = g_step[2, k * M : (k + 1) * M]
-            ro = g_step[3, k * M : (k + 1) * M]
-            # Loops of one written array each, so that they vectorise
-            for i in range(M):
-                dcn[i] = dck[i] + dh[i] * go[i] * (one - tc[i] * tc[i])
-            for i in range(M):
-                ri[i] = dcn[i] * gg[i] * gi[i] * (one - gi[i])
-            for i in range(M):
-                rf[i] = dcn[i] * cp[i] * gf[i] * (one - gf[i])
-            for i in range(M):
-                rg[i] = dcn[i] * gi[i] * (one - gg[i] * gg[i])
-            for i in range(M):
-                ro[i] = dh[i] * tc[i] * go[i] * (one - go[i])
-            for i in range(M):
-                dck[i] = dcn[i] * gf[i]
-            for g in range(4):
-                _copy(g_all[g, k, t * M : (t + 1) * M], g_step[g, k * M : (k + 1) * M])
+            for b in range(B):
+                r = k * B + b
+                dh = pend[r]
+                dck = dc[r]
+                row = g_step[r]
+                gi = gates[0, t, b]
+                gf = gates[1, t, b]
+                gg = gates[2, t, b]
+                go = gates[3, t, b]
+                tb = tc[b]
+                cpb = cp[b]
+                # Loops of one written array each, so that they vectorise
+                for i in range(H):
+                    dcn[i] = dck[i] + dh[i] * go[i] * (one - tb[i] * tb[i])
+                for i in range(H):
+                    row[i] = dcn[i] * gg[i] * gi[i] * (one - gi[i])
+                for i in range(H):
+                    row[H + i] = dcn[i] * cpb[i] * gf[i] * (one - gf[i])
+                for i in range(H):
+                    row[2 * H + i] = dcn[i] * gi[i] * (one - gg[i] * gg[i])
+                for i in range(H):
+                    row[3 * H + i] = dh[i] * tb[i] * go[i] * (one - go[i])
+                for i in range(H):
+                    dck[i] = dcn[i] * gf[i]
+            _copy(g_all[k, t * B : (t + 1) * B].reshape(B * G), g_step[k * B : (k + 1) * B].reshape(B * G))
         if t > 0:
             for k in range(K):
-                _copy(pend[k * M : (k + 1) * M], output_grads[k, t - 1].reshape(M))
-            for g in range(4):
-                _mm_nn(g_step[g].reshape(R, H), weight_hh[g * H : (g + 1) * H], pend.reshape(R, H), scal, True)
+                _copy(pend[k * B : (k + 1) * B].reshape(M), output_grads[k, t - 1].reshape(M))
+            _mm_nn(g_step, weight_hh, pend, scal, True)  # dh(t-1) += dgates(t) @ W_hh, all gates at once
     xf = x.reshape(T * B, D)
     ones = np.ones((T * B, 1), dtype)
     for k in range(K):
-        for g in range(4):
-            gk = g_all[g, k].reshape(T * B, H)
-            _mm_tn(gk, xf, grad_ih[k, g * H : (g + 1) * H], scal, False)
-            _mm_tn(gk[:B], h0, grad_hh[k, g * H : (g + 1) * H], scal, False)
-            if T > 1:
-                _mm_tn(
-                    gk[B:],
-                    out_h[: T - 1].reshape((T - 1) * B, H),
-                    grad_hh[k, g * H : (g + 1) * H],
-                    scal,
-                    True,
-                )
-            _mm_tn(ones, gk, grad_bias[k, g * H : (g + 1) * H].reshape(1, H), scal, False)
+        gk = g_all[k]
+        _mm_tn(gk, xf, grad_ih[k], scal, False)
+        _mm_tn(gk[:B], h0, grad_hh[k], scal, False)
+        if T > 1:
+            _mm_tn(gk[B:], out_h[: T - 1].reshape((T - 1) * B, H), grad_hh[k], scal, True)
+        _mm_tn(ones, gk, grad_bias[k].reshape(1, G), scal, False)
 
 
 def lstm_forward(x, h0, c0, weight_ih, weight_hh, bias, dtype=None, out=None):

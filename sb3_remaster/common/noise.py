@@ -13,6 +13,8 @@ class AnnealedOUNoise:
         n <- clip((1 - theta) n + scale * sqrt(2 theta) * xi, -clip * scale, clip * scale)
 
     ``scale`` (the paper's e, in action units) is set by the caller each step from its schedule.
+    ReMASTER on the CPU kernels runs the same step compiled, on this object's generator and noise
+    (``kernels.ou_exploration_kernel``; tests/test_remaster.py holds the two to the same bits).
 
     :param n_envs: Number of parallel environments.
     :param action_dim: Number of action dimensions.

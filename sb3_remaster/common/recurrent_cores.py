@@ -25,6 +25,7 @@ from torch import nn
 from sb3_remaster.common.type_aliases import RNNState
 
 _blas_threads: int | None = None
+_data_ptr = th.Tensor.data_ptr
 
 
 def _match_blas_threads() -> None:
@@ -41,6 +42,58 @@ def _match_blas_threads() -> None:
         _blas_threads = threads
 
 
+class _StepState(Sequence):
+    """
+    The state ``MTSRNN.step_with_kernels`` returns: the sequence of its tensors, made on first access
+    (acting itself needs none), views of one packed array, which it keeps (``packed``: the step's
+    batch size, dtype and level sizes, and the array) so that the next step starts from one copy of
+    it; ``arrays`` are the same views in numpy (``state_arrays``). A copy or a pickle is a plain
+    tuple of tensors (which no longer view that array).
+    """
+
+    __slots__ = ("packed", "arrays", "_tensors")
+
+    def __init__(self, packed: tuple[tuple, np.ndarray], arrays: list[np.ndarray]) -> None:
+        self.packed = packed
+        self.arrays = arrays
+        self._tensors: tuple[th.Tensor, ...] | None = None
+
+    @property
+    def tensors(self) -> tuple[th.Tensor, ...]:
+        """The state as a tuple of tensors (``RNNState``), views of ``arrays``."""
+        if self._tensors is None:
+            self._tensors = tuple(th.from_numpy(array) for array in self.arrays)
+        return self._tensors
+
+    def __getitem__(self, index):
+        return self.tensors[index]
+
+    def __len__(self) -> int:
+        return len(self.arrays)
+
+    def __iter__(self):
+        return iter(self.tensors)
+
+    def __reduce__(self):
+        return tuple, (self.tensors,)
+
+    def __repr__(self) -> str:
+        return repr(self.tensors)
+
+
+def state_arrays(state: RNNState) -> tuple[np.ndarray, ...] | list[np.ndarray]:
+    """
+    The tensors of a recurrent state as numpy arrays (CPU copies of tensors elsewhere), e.g. to
+    store it: those a state of ``MTSRNN.step_with_kernels`` already has, views of its tensors.
+
+    :param state: Each tensor (batch, size_i).
+    :return: Each (batch, size_i).
+    """
+    if type(state) is _StepState:
+        return state.arrays
+    return tuple(tensor.cpu().numpy() for tensor in state)
+
+
 class RecurrentCore(nn.Module):
     """Base class of the recurrent cores: holds the shared interface and the zero initial state."""
 
@@ -51,6 +104,10 @@ class RecurrentCore(nn.Module):
     state_names: tuple[str, ...]
     #: Whether ``sequence_gradients`` is implemented (a backward by hand instead of autograd).
     has_sequence_gradients: bool = False
+    #: Whether the core never has neuronal noise, so that a pass over a window from a state always
+    #: gives the same outputs (``ReMASTERPolicy.replay`` then reuses pass A as the training pass).
+    #: False for the MTSRNN even where its noise is off, so that its passes stay as they are.
+    noise_free: bool = False
     #: Multiplies every level's neuronal noise std; the algorithm anneals it per episode.
     noise_multiplier: float = 1.0
 
@@ -359,9 +416,10 @@ class MTSRNN(RecurrentCore):
 
     # ----- the compiled CPU path --------------------------------------------------------------------
     def _kernels_for(self, x: th.Tensor) -> bool:
+        # is_cpu: a flag, where .device builds an object (this runs every acting step)
         if self.kernels is None:
-            return x.device.type == "cpu"
-        if self.kernels and x.device.type != "cpu":
+            return x.is_cpu
+        if self.kernels and not x.is_cpu:
             raise ValueError(f"cpu_kernels=True runs on the CPU only, got a tensor on {x.device}")
         return bool(self.kernels)
 
@@ -375,16 +433,16 @@ class MTSRNN(RecurrentCore):
         directly, ``core.input_weight = nn.Parameter(...)``, is not seen: load weights with
         ``load_state_dict``.) Not thread-safe: one policy acts and updates in one thread.
         """
-        from sb3_remaster.common.kernels import MTSRNNLayout
-
         _match_blas_threads()
         layout = getattr(self, "_kernel_layout", None)
         if layout is None:
+            from sb3_remaster.common.kernels import MTSRNNLayout
+
             layout = self._kernel_layout = MTSRNNLayout.from_core(self)
             self._kernel_leaks = np.array(self._leaks, dtype=np.float64)
         if getattr(self, "_kernel_params", None) is None:  # walking the ParameterLists each call is slow
             self._kernel_params = list(self.parameters())
-        pointers = [p.data_ptr() for p in self._kernel_params]
+        pointers = list(map(_data_ptr, self._kernel_params))  # every acting step: the leanest loop
         if pointers != getattr(self, "_kernel_pointers", None):
             params = dict(self.named_parameters())
             first = self.input_weight
@@ -396,9 +454,12 @@ class MTSRNN(RecurrentCore):
                     view = flat[offset : offset + math.prod(shape)].view(shape)
                     view.copy_(params[name])
                     params[name].data = view
-            self._kernel_flat = flat
+            self._kernel_flat, self._kernel_flat_array = flat, None
             self._kernel_pointers = [p.data_ptr() for p in self._kernel_params]
-        return self._kernel_flat.numpy()
+        array = self.__dict__.get("_kernel_flat_array")
+        if array is None:  # kept: .numpy() per call costs ~1 us
+            array = self._kernel_flat_array = self._kernel_flat.numpy()
+        return array
 
     def _pack_levels(self, per_level: Sequence[th.Tensor | None], lead: tuple[int, ...], dtype: th.dtype) -> np.ndarray:
         """Per-level tensors (*lead, n_l) packed level after level, the kernels' layout (None: unread)."""
@@ -491,8 +552,10 @@ class MTSRNN(RecurrentCore):
         :param episode_starts: (batch,) bool, True where the state is zeroed before the step; None: none.
         :param head_weight: (A, size_1), ``nn.Linear`` layout. :param head_bias: (A,).
         :param deterministic: Switch the neuronal noise off.
-        :return: The action means (batch, A), numpy in the parameters' dtype, and the new state:
-            views of one array allocated by this call (never reused by a later one).
+        :return: The action means (batch, A), numpy in the parameters' dtype, and the new state: a
+            sequence of tensors, made on first access, views of one array allocated by this call
+            (never reused by a later one); passed back as ``state``, the next step starts from it
+            with one copy.
         """
         theta = self._kernel_theta()
         batch_size = x.shape[0]
@@ -507,22 +570,22 @@ class MTSRNN(RecurrentCore):
             buffers = cache[key] = self._kernel_step_buffers(batch_size, self._kernel_flat.dtype)
         slices, total, noise, noise_views, no_starts = buffers
         multiplier = 0.0 if deterministic else self.noise_multiplier
-        last_multiplier, scales = cache.get("scales", (None, None))
-        if multiplier != last_multiplier:  # the multiplier changes once per episode
+        noise_key = (multiplier, self.noise_std)
+        scales_key, scales, noisy_levels = cache.get("scales", (None, None, None))
+        if noise_key != scales_key:  # the multiplier changes once per episode
             scales = np.array([std * multiplier for std in self.noise_std])
-            cache["scales"] = (multiplier, scales)
-        # The noise first, as forward draws it before the step
-        packed_noise = theta[:0]
-        for level, std in enumerate(self.noise_std):
-            if std * multiplier != 0.0:
-                th.randn(1, batch_size, self.level_sizes[level], out=noise_views[level])
-                packed_noise = noise.numpy()
+            noisy_levels = [level for level, std in enumerate(self.noise_std) if std * multiplier != 0.0]
+            cache["scales"] = (noise_key, scales, noisy_levels)
+        # The noise first, as forward draws it before the step (th.randn fills by normal_: the same draws)
+        for level in noisy_levels:
+            noise_views[level].normal_()
+        packed_noise = noise if noisy_levels else theta[:0]
         # The new state: the old one copied into a fresh array (c_1 ... c_L, then u_1 ... u_L), which the
-        # kernel zeroes at the episode starts and steps in place. One copy when the state is the one the
-        # last call returned (acting's case), whose tensors are views of one such array
-        last_key, last_state, last_array = cache.get("last", (None, None, None))
-        if last_state is state and last_key == key:
-            new = last_array.copy()
+        # kernel zeroes at the episode starts and steps in place. One copy when the state is one this
+        # method returned (acting's case), whose tensors are views of one such array
+        layout_key = (key, self.level_sizes)
+        if type(state) is _StepState and state.packed[0] == layout_key:
+            new = state.packed[1].copy()
         else:
             new = np.empty(2 * total, theta.dtype)
             for (start, stop, _), tensor in zip(slices, state):
@@ -534,7 +597,7 @@ class MTSRNN(RecurrentCore):
         if head is None or head[0] is not head_weight or head[1] is not head_bias or head[2] != pointers:
             arrays = (head_weight.detach().numpy(), head_bias.detach().numpy())
             head = cache["head"] = (head_weight, head_bias, pointers, *arrays)
-        means = np.empty((batch_size, head_weight.shape[0]), theta.dtype)
+        means = np.empty((batch_size, head[3].shape[0]), theta.dtype)
         cache["kernel"](
             np.ascontiguousarray(x.reshape(batch_size, -1), dtype=theta.dtype),
             no_starts if episode_starts is None else np.ascontiguousarray(episode_starts, dtype=np.bool_),
@@ -549,14 +612,15 @@ class MTSRNN(RecurrentCore):
             head[4],
             means,
         )
-        new_state = tuple(th.from_numpy(new[start:stop].reshape(batch_size, size)) for start, stop, size in slices)
-        cache["last"] = (key, new_state, new)
-        return means, new_state
+        arrays = [new[start:stop].reshape(batch_size, size) for start, stop, size in slices]
+        return means, _StepState((layout_key, new), arrays)
 
     def __getstate__(self) -> dict:
-        # Not step_with_kernels' cache: its numpy arrays and tensors share memory, which copies would split
+        # Not step_with_kernels' cache nor the parameters' numpy view: their numpy arrays and tensors
+        # share memory, which copies would split
         state = super().__getstate__()
         state.pop("_kernel_step_cache", None)
+        state.pop("_kernel_flat_array", None)
         return state
 
     def _forget_kernel_parameters(self) -> None:
@@ -577,8 +641,8 @@ class MTSRNN(RecurrentCore):
     def _kernel_step_buffers(self, batch_size: int, dtype: th.dtype) -> tuple:
         """``step_with_kernels``' fixed buffers for one batch size: the state's (start, stop, size) in the
         packed state array, in state order, its c block's size, the noise buffer (level-major, read by
-        the kernel only) with its per-level (1, batch, size_l) views, which ``th.randn`` fills, and an
-        empty episode-starts array."""
+        the kernel only; numpy) with its per-level (1, batch, size_l) tensor views, which torch's
+        generator fills, and an empty episode-starts array."""
         total = batch_size * sum(self.level_sizes)
         slices = []
         for level, size in enumerate(self.level_sizes):
@@ -587,7 +651,7 @@ class MTSRNN(RecurrentCore):
         with th.inference_mode(False):  # normal tensors: written to inside and outside inference mode
             noise = th.zeros(total, dtype=dtype)
             views = [noise[start:stop].view(1, batch_size, size) for start, stop, size in slices[::2]]
-        return slices, total, noise, views, np.zeros(0, dtype=np.bool_)
+        return slices, total, noise.numpy(), views, np.zeros(0, dtype=np.bool_)
 
 
 class LSTMCore(RecurrentCore):
@@ -601,6 +665,14 @@ class LSTMCore(RecurrentCore):
     :param timescale: Only sets the discount, gamma = 1 - K / timescale. The default sqrt(2 * 8) = 4
         is the geometric mean of the MTSRNN's timescales and gives the original's gamma of 0.96.
     """
+
+    #: Run the no-grad passes over windows (the replay passes) and ``sequence_gradients`` through the
+    #: compiled CPU kernels (``kernels.lstm_forward_kernel``, ``kernels.lstm_backward_kernel``), by
+    #: the rule of ``MTSRNN.kernels``: None (default) on a CPU device, True always (an error off the
+    #: CPU), False never (``nn.LSTM`` and autograd throughout, the reference; CUDA). Acting (one
+    #: step) stays in PyTorch. The policy sets it (``cpu_kernels``).
+    kernels: bool | None = None
+    noise_free = True
 
     def __init__(self, input_dim: int, hidden_size: int = 75, timescale: float = 4.0) -> None:
         super().__init__()
@@ -643,7 +715,126 @@ class LSTMCore(RecurrentCore):
         :param noise: Ignored.
         :return: ``(h for every step,)`` with shape (seq_len, batch, hidden_size), and the final ``(h, c)``.
         """
+        # Windows without gradient through the kernel; a single step (acting) stays in PyTorch
+        if x.shape[0] > 1 and not th.is_grad_enabled() and self._kernels_for(x):
+            return self._forward_with_kernels(x, state)
         h, c = state
         # nn.LSTM wants (n_layers, batch, hidden) states
         output, (h_n, c_n) = self.lstm(x, (h.unsqueeze(0).contiguous(), c.unsqueeze(0).contiguous()))
         return (output,), (h_n.squeeze(0), c_n.squeeze(0))
+
+    @property
+    def has_sequence_gradients(self) -> bool:  # type: ignore[override]
+        """The LSTM's hand-written backward is the CPU kernel: there only where the kernels run."""
+        return self._kernels_for(self.lstm.weight_hh_l0)
+
+    @th.no_grad()
+    def sequence_gradients(
+        self, x: th.Tensor, state: RNNState, outputs: Sequence[th.Tensor], output_grads: Sequence[th.Tensor]
+    ) -> list[th.Tensor]:
+        """
+        Backpropagation through time by hand for K losses at once (``kernels.lstm_backward_kernel``;
+        only where the kernels run: ``has_sequence_gradients``). The backward needs the forward's
+        cell states and gates: when ``outputs[0]`` is a view of the last kernel forward's output (a
+        block of the replay passes, as ``ReMASTERPolicy.replay(..., with_training_pass=True)`` gives
+        it) they are taken from that forward, otherwise the forward runs again. autograd through
+        ``forward`` stays the reference (``tests/test_fast_update.py``).
+
+        :param x: The observations of the forward pass, (seq_len, batch, input_dim).
+        :param state: Its initial state ``(h, c)``.
+        :param outputs: ``(h,)`` of that pass, (seq_len, batch, hidden_size).
+        :param output_grads: ``(dLoss_k/dh,)``: (K, seq_len, batch, hidden_size).
+        :return: The gradients of the K losses, (K, *param.shape), for each parameter of
+            ``self.parameters()`` in that order (``bias_ih_l0``'s equals ``bias_hh_l0``'s).
+        """
+        if not self._kernels_for(x):
+            raise NotImplementedError("LSTMCore's hand-written backward runs on the CPU kernels only; use autograd")
+        from sb3_remaster.common.kernels import lstm_backward_kernel
+
+        _match_blas_threads()
+        w_ih, w_hh, _ = weights = self._kernel_weights()
+        dtype = self.lstm.weight_hh_l0.dtype
+        x_np, h0, c0 = (tensor.detach().to(dtype).contiguous().numpy() for tensor in (x, *state))
+        found = self._last_forward_arrays(outputs[0])
+        if found is None:  # not from the last kernel forward: run it again
+            found = self._run_forward_kernel(x_np, h0, c0, weights)
+        out_h, out_c, gates = found
+        grads_h = output_grads[0].detach().to(dtype).contiguous().numpy()
+        n_losses = grads_h.shape[0]
+        hidden, input_dim = w_hh.shape[1], w_ih.shape[1]
+        grad_ih = np.empty((n_losses, 4 * hidden, input_dim), w_hh.dtype)
+        grad_hh = np.empty((n_losses, 4 * hidden, hidden), w_hh.dtype)
+        grad_bias = np.empty((n_losses, 4 * hidden), w_hh.dtype)
+        lstm_backward_kernel(x_np, h0, c0, out_h, out_c, gates, grads_h, w_hh, grad_ih, grad_hh, grad_bias)
+        bias_grad = th.from_numpy(grad_bias)
+        # Order of parameters(): weight_ih, weight_hh, bias_ih (its own copy: never one tensor for two
+        # parameters' .grad, which clipping scales in place), bias_hh
+        return [th.from_numpy(grad_ih), th.from_numpy(grad_hh), bias_grad.clone(), bias_grad]
+
+    # ----- the compiled CPU path --------------------------------------------------------------------
+    def _kernels_for(self, x: th.Tensor) -> bool:
+        if self.kernels is None:
+            return x.device.type == "cpu"
+        if self.kernels and x.device.type != "cpu":
+            raise ValueError(f"cpu_kernels=True runs on the CPU only, got a tensor on {x.device}")
+        return bool(self.kernels)
+
+    def _kernel_weights(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """numpy views of weight_ih (4H, D) and weight_hh (4H, H), and the one bias bias_ih + bias_hh
+        (4H,): read on every call, so nothing follows the parameters (no packed copy to keep)."""
+        lstm = self.lstm
+        with th.no_grad():
+            bias = lstm.bias_ih_l0 + lstm.bias_hh_l0
+        return tuple(np.ascontiguousarray(t.detach().numpy()) for t in (lstm.weight_ih_l0, lstm.weight_hh_l0, bias))
+
+    def _run_forward_kernel(
+        self, x: np.ndarray, h0: np.ndarray, c0: np.ndarray, weights: tuple[np.ndarray, ...]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        from sb3_remaster.common.kernels import lstm_forward_kernel
+
+        seq_len, batch_size = x.shape[:2]
+        hidden = weights[1].shape[1]
+        out_h = np.empty((seq_len, batch_size, hidden), x.dtype)
+        out_c = np.empty_like(out_h)
+        gates = np.empty((4, seq_len, batch_size, hidden), x.dtype)
+        lstm_forward_kernel(x, h0, c0, *weights, out_h, out_c, gates)
+        return out_h, out_c, gates
+
+    def _forward_with_kernels(self, x: th.Tensor, state: RNNState) -> tuple[tuple[th.Tensor, ...], RNNState]:
+        _match_blas_threads()
+        dtype = self.lstm.weight_hh_l0.dtype
+        x_np, h0, c0 = (tensor.detach().to(dtype).contiguous().numpy() for tensor in (x, *state))
+        out_h, out_c, gates = arrays = self._run_forward_kernel(x_np, h0, c0, self._kernel_weights())
+        h_seq, c_seq = th.from_numpy(out_h), th.from_numpy(out_c)
+        # Kept for sequence_gradients on a block of this pass (the replay's training block)
+        self._kernel_last_forward = (h_seq.dtype, *arrays)
+        return (h_seq,), (h_seq[-1], c_seq[-1])
+
+    def _last_forward_arrays(self, output: th.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """h, c and the gates of the block of the last kernel forward that ``output`` is a view of
+        (some steps of some columns of its h), C-contiguous; None where it is no such view."""
+        last = self.__dict__.get("_kernel_last_forward")
+        if last is None or output.device.type != "cpu" or output.dim() != 3:
+            return None
+        dtype, out_h, out_c, gates = last
+        if output.dtype != dtype or output.untyped_storage().data_ptr() != out_h.ctypes.data:
+            return None
+        n_steps, n_columns, hidden = out_h.shape
+        seq_len, batch_size, size = output.shape
+        if size != hidden or output.stride() != (n_columns * hidden, hidden, 1):
+            return None
+        first_step, rest = divmod(output.storage_offset(), n_columns * hidden)
+        first_column, remainder = divmod(rest, hidden)
+        if remainder or first_step + seq_len > n_steps or first_column + batch_size > n_columns:
+            return None
+        block = (slice(first_step, first_step + seq_len), slice(first_column, first_column + batch_size))
+        return tuple(np.ascontiguousarray(a) for a in (out_h[block], out_c[block], gates[(slice(None), *block)]))
+
+    def __getstate__(self) -> dict:
+        state = super().__getstate__()
+        state.pop("_kernel_last_forward", None)  # a cache (and large)
+        return state
+
+    def _apply(self, fn, recurse=True):  # type: ignore[override]
+        self.__dict__.pop("_kernel_last_forward", None)
+        return super()._apply(fn, recurse)

@@ -44,13 +44,14 @@ class ReMASTERPolicy(BasePolicy):
         square starts at 1) on PyTorch's multi-tensor kernels.
     :param optimizer_kwargs: Extra arguments of the optimiser. Default ``alpha=0.99, eps=1e-10``.
     :param fast_backward: Differentiate the recurrence by hand in updates where the core can
-        (``RecurrentCore.has_sequence_gradients``: the MTSRNN; same gradients as autograd, several
-        times faster); False uses autograd, the reference.
-    :param cpu_kernels: Run the MTSRNN's acting step, its no-grad passes over windows (the replay
-        passes) and its hand-written backward through compiled CPU kernels (numba,
+        (``RecurrentCore.has_sequence_gradients``: the MTSRNN, and the LSTM on the CPU kernels; same
+        gradients as autograd, faster); False uses autograd, the reference.
+    :param cpu_kernels: Run the core's no-grad passes over windows (the replay passes) and its
+        hand-written backward, and the MTSRNN's acting step, through compiled CPU kernels (numba,
         ``sb3_remaster.common.kernels``; compiled on first use and cached on disk): None (default)
         whenever the policy is on the CPU, True always (an error off the CPU), False never (PyTorch
-        throughout: the reference, and the path on CUDA). The LSTM runs in PyTorch.
+        throughout: the reference, and the path on CUDA). The LSTM's acting step stays in PyTorch,
+        and its hand-written backward exists only as the kernel (without it: autograd).
     :param normalize_images: Unused (observations are vectors); kept for SB3's ``BasePolicy.load``.
     """
 
@@ -120,8 +121,7 @@ class ReMASTERPolicy(BasePolicy):
             if self.noise_std not in (None, 0, 0.0, (0.0,), [0.0]):
                 raise ValueError(f"rnn_type='lstm' has no neuronal noise: noise_std must be 0, got {self.noise_std}")
             self.core = LSTMCore(input_dim, hidden_size=sizes[0], timescale=taus[0])
-        if isinstance(self.core, MTSRNN):
-            self.core.kernels = self.cpu_kernels
+        self.core.kernels = self.cpu_kernels
         self.value_heads = nn.ModuleList(nn.Linear(size, 1) for size in self.core.level_sizes)
         self.action_head = nn.Linear(self.core.level_sizes[0], action_dim)
         with th.no_grad():
@@ -221,7 +221,8 @@ class ReMASTERPolicy(BasePolicy):
         current weights.
         With ``with_training_pass`` a third block runs the window itself, whose level outputs (and
         values and means) then feed the hand-written backward (``loss_gradients(...,
-        level_outputs=...)`` or ``gradients_from_heads``).
+        level_outputs=...)`` or ``gradients_from_heads``); for a core without neuronal noise
+        (``RecurrentCore.noise_free``: the LSTM) that pass is pass A itself, so no block is added.
         With ``next_start_states``, pass B instead starts, where ``next_start_stored`` is True, from
         those states (the stored states after each window's first step) over the next observations:
         the original's pass B.
@@ -247,7 +248,9 @@ class ReMASTERPolicy(BasePolicy):
                 th.where(next_start_stored.unsqueeze(-1), stored_state, state)
                 for stored_state, state in zip(next_start_states, initial_states)
             )
-        blocks = [inputs_a, inputs_b, inputs_a] if with_training_pass else [inputs_a, inputs_b]
+        # A core without neuronal noise (the LSTM) gives the training pass exactly as pass A: one block less
+        shared = with_training_pass and self.core.noise_free
+        blocks = [inputs_a, inputs_b, inputs_a] if with_training_pass and not shared else [inputs_a, inputs_b]
         x = self.flatten_observations(th.cat(blocks, dim=1))  # (seq_len + 1, n_blocks * n_seq, obs_dim)
         block_states = [initial_states, states_b, initial_states][: len(blocks)]
         state = tuple(th.cat(parts, dim=0) for parts in zip(*block_states))
@@ -257,7 +260,7 @@ class ReMASTERPolicy(BasePolicy):
         if next_start_states is not None:  # V(s_t+1) at step t of a pass started after the first step
             stored = next_start_stored.view(1, 1, n_seq)
             next_values = th.where(stored, values_all[:, :-1, n_seq : 2 * n_seq], next_values)
-        training = slice(2 * n_seq, None) if with_training_pass else None
+        training = None if not with_training_pass else slice(0, n_seq) if shared else slice(2 * n_seq, None)
         return ReplayOutputs(
             values=values_all[:, :-1, :n_seq],
             next_values=next_values,
@@ -442,6 +445,29 @@ class ReMASTERPolicy(BasePolicy):
         if mode != self.training:
             super().set_training_mode(mode)
 
+    def act_with_kernels(
+        self, observation: np.ndarray, state: RNNState, episode_starts: np.ndarray
+    ) -> tuple[np.ndarray, RNNState] | None:
+        """
+        ``act`` on the MTSRNN's compiled step (``MTSRNN.step_with_kernels``) where its kernel path is
+        on: the same maths and noise draws, numpy throughout (so no inference mode to enter).
+
+        :param observation: (n_envs, *obs_shape)
+        :param state: State before this step, each tensor (n_envs, size_i).
+        :param episode_starts: (n_envs,) True where ``observation`` is the first of an episode.
+        :return: The action means in the parameters' dtype (float32 unless the policy was converted)
+            and the new state (a sequence of tensors made on first access, see ``step_with_kernels``);
+            None where the policy does not act on the kernels.
+        """
+        core = self.core
+        if not isinstance(core, MTSRNN):
+            return None
+        head = self.action_head
+        weight = head.weight
+        if not core._kernels_for(weight):
+            return None
+        return core.step_with_kernels(observation, state, episode_starts, weight, head.bias)
+
     def act(
         self, observation: np.ndarray, state: RNNState, episode_starts: np.ndarray
     ) -> tuple[np.ndarray, RNNState]:
@@ -452,17 +478,14 @@ class ReMASTERPolicy(BasePolicy):
         :param observation: (n_envs, *obs_shape)
         :param state: State before this step, each tensor (n_envs, size_i).
         :param episode_starts: (n_envs,) True where ``observation`` is the first of an episode.
-        :return: Action means (n_envs, action_dim) in [-1, 1] (float64) and the new state.
+        :return: Action means (n_envs, action_dim) in [-1, 1] (float64) and the new state (on the
+            kernels a sequence of tensors, see ``act_with_kernels``).
         """
+        stepped = self.act_with_kernels(observation, state, episode_starts)
+        if stepped is not None:
+            return stepped[0].astype(np.float64), stepped[1]
         head = self.action_head
-        weight = head.weight
-        core = self.core
-        # The MTSRNN's compiled step where its kernel path is on: the same maths and noise draws (numpy
-        # throughout, so no inference mode to enter)
-        if isinstance(core, MTSRNN) and core._kernels_for(weight):
-            means, new_state = core.step_with_kernels(observation, state, episode_starts, weight, head.bias)
-            return means.astype(np.float64), new_state
-        device = weight.device  # cheaper than BasePolicy.device, which walks the modules
+        device = head.weight.device  # cheaper than BasePolicy.device, which walks the modules
         with th.inference_mode():
             x = th.as_tensor(observation, device=device).reshape(1, observation.shape[0], -1).float()
             if episode_starts.any():

@@ -19,6 +19,7 @@ from tqdm.rich import tqdm
 
 from sb3_remaster.common.buffers import SequenceReplayBuffer
 from sb3_remaster.common.noise import AnnealedOUNoise
+from sb3_remaster.common.recurrent_cores import state_arrays
 from sb3_remaster.common.type_aliases import (
     ActingInputs,
     ReplayOutputs,
@@ -397,15 +398,37 @@ class ReMASTER(OffPolicyAlgorithm):
         """Current factor exp(-decay * n) (or decay(progress)) on every level's neuronal noise std."""
         return self._decay_factor("neuronal_noise_decay")
 
-    def _apply_noise_schedules(self) -> None:
+    def _noise_levels(self) -> tuple[float, float]:
+        """
+        ``(neuronal_noise_multiplier, action_noise_amplitude)``, read every step: with both decays
+        given as rates, computed again only when their inputs change (once per episode, or per step
+        with ``noise_schedule_unit="step"``); a schedule of the progress is called every time.
+        """
+        action_decay, neuronal_decay = self.action_noise_decay, self.neuronal_noise_decay
+        if callable(action_decay) or callable(neuronal_decay):
+            return self.neuronal_noise_multiplier, self.action_noise_amplitude
+        # The count's inputs directly (schedule_count without its properties' calls)
+        if self.noise_schedule_unit == "step":
+            count = self.num_timesteps - self._warmup_start_timestep
+        else:
+            count = self._episode_num - self._schedule_start_episode
+        key = (count, action_decay, neuronal_decay, self.action_noise_scale, self.action_noise_floor)
+        cached = self.__dict__.get("_noise_levels_cache")
+        if cached is None or cached[0] != key:
+            cached = self._noise_levels_cache = (key, (self.neuronal_noise_multiplier, self.action_noise_amplitude))
+        return cached[1]
+
+    def _apply_noise_schedules(self) -> float:
+        """Put the neuronal noise multiplier and the action std on their schedules; returns the amplitude."""
         # Set only on change: nn.Module attribute writes are slow, and this runs every step
-        multiplier, amplitude = self.neuronal_noise_multiplier, self.action_noise_amplitude
+        multiplier, amplitude = self._noise_levels()
         if self.policy.core.noise_multiplier != multiplier:
             self.policy.core.noise_multiplier = multiplier
             if self.target_policy is not None:
                 self.target_policy.core.noise_multiplier = multiplier
         if self.policy.action_std != amplitude:
             self.policy.action_std = amplitude
+        return amplitude
 
     def restart_schedules(
         self,
@@ -444,7 +467,8 @@ class ReMASTER(OffPolicyAlgorithm):
         stored, and the rollout moves on, after the callbacks).
         """
         starts = np.asarray(self._last_episode_starts, dtype=bool).reshape(-1)
-        return ActingInputs(self._last_obs, starts, self._next_rollout_state)  # type: ignore[arg-type]
+        # tuple(): the kernels' step keeps a lazy sequence of the tensors
+        return ActingInputs(self._last_obs, starts, tuple(self._next_rollout_state))  # type: ignore[arg-type]
 
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
@@ -452,19 +476,98 @@ class ReMASTER(OffPolicyAlgorithm):
         """
         Act with the policy and the exploration noise (also during the warm-up, so that the stored
         states are the network's). Keeps the new state and the behaviour log-density for
-        ``_store_transition``.
+        ``_store_transition``. On the CPU kernels the exploration is compiled too
+        (``_explore_with_kernels``: the same numbers as ``_explore``).
         """
-        self._apply_noise_schedules()
+        amplitude = self._apply_noise_schedules()
         episode_starts = np.asarray(self._last_episode_starts, dtype=bool)
-        mean, self._next_rollout_state = self.policy.act(
-            self._last_obs, self._rollout_state, episode_starts  # type: ignore[arg-type]
-        )
-        amplitude = self.action_noise_amplitude
+        policy = self.policy
+        stepped = policy.act_with_kernels(self._last_obs, self._rollout_state, episode_starts)  # type: ignore[arg-type]
+        if stepped is None:
+            mean, self._next_rollout_state = policy.act(
+                self._last_obs, self._rollout_state, episode_starts  # type: ignore[arg-type]
+            )
+            return self._explore(mean, episode_starts, amplitude)
+        means, self._next_rollout_state = stepped
+        explored = self._explore_with_kernels(means, episode_starts, amplitude)
+        return self._explore(means.astype(np.float64), episode_starts, amplitude) if explored is None else explored
+
+    def _explore(
+        self, mean: np.ndarray, episode_starts: np.ndarray, amplitude: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        The exploration on the policy's means: the OU step, the executed action (stored, counted
+        where it leaves [-1, 1]) and its behaviour log-density (kept for ``_store_transition``).
+
+        :param mean: (n_envs, action_dim) the policy's means, float64.
+        :param episode_starts: (n_envs,) bool, True where the OU process restarts.
+        :param amplitude: The current OU amplitude.
+        :return: The action unscaled to the bounds (executed) and the scaled one (stored).
+        """
         noise = self._ou_noise(amplitude, episode_starts)
         scaled_action = mean + noise
-        self._out_of_bounds += (int(np.count_nonzero(np.abs(scaled_action) > 1.0)), scaled_action.size)
+        self._out_of_bounds[0] += int(np.count_nonzero(np.abs(scaled_action) > 1.0))
+        self._out_of_bounds[1] += scaled_action.size
         self._behaviour_log_prob = gaussian_log_prob(noise, amplitude + self.behaviour_std_eps)
         return self.policy.unscale_action(scaled_action), scaled_action
+
+    def _explore_with_kernels(
+        self, means: np.ndarray, episode_starts: np.ndarray, amplitude: float
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """
+        ``_explore`` in one compiled call (``kernels.ou_exploration_kernel``): the OU step, the
+        executed action, its behaviour log-density and the action unscaled to the bounds, bit for
+        bit as ``_explore`` computes them, from the same draw of the OU generator.
+
+        :param means: (n_envs, action_dim) the policy's means, float32 or float64.
+        :param episode_starts: (n_envs,) bool, True where the OU process restarts.
+        :param amplitude: The current OU amplitude.
+        :return: The unscaled and the scaled actions; None where ``_explore`` must run instead (a
+            policy with its own ``unscale_action``, an action space that is not flat).
+        """
+        ou = self._ou_noise
+        policy = self.policy
+        key = (amplitude, ou.theta, ou.clip, self.behaviour_std_eps, policy)
+        cache = self.__dict__.get("_exploration_cache")
+        # The space by identity: Box's == is np.allclose of the bounds
+        if cache is None or cache[0] != key or cache[1] is not policy.action_space:
+            cache = self._exploration_cache = (key, policy.action_space, self._exploration_constants(amplitude))
+        constants = cache[2]
+        if constants is None:
+            return None
+        kernel, coefs, low, span = constants
+        xi = ou.rng.standard_normal(ou.noise.shape)
+        # Fresh outputs every step: the caller keeps the actions, the OU process the noise
+        out, log_prob = np.empty((4, *xi.shape)), np.empty(xi.shape[0])
+        kernel(means, xi, ou.noise, episode_starts, coefs, low, span, out, log_prob, self._out_of_bounds)
+        if xi.shape[1] > 2:  # gaussian_log_prob's sum of the terms: numpy's summation order
+            log_prob = out[2].sum(-1) - coefs[5]
+        ou.noise = out[0]
+        self._behaviour_log_prob = log_prob
+        return out[3], out[1]
+
+    def _exploration_constants(self, amplitude: float) -> tuple | None:
+        """What ``_explore_with_kernels`` needs at this amplitude, computed as ``_explore`` computes it."""
+        from sb3_remaster.common.kernels import ou_exploration_kernel
+
+        space = self.policy.action_space
+        if type(self.policy).unscale_action is not BasePolicy.unscale_action or np.ndim(space.low) != 1:
+            return None
+        ou = self._ou_noise
+        std = amplitude + self.behaviour_std_eps
+        coefs = np.array(
+            [
+                1.0 - ou.theta,
+                amplitude * math.sqrt(2.0 * ou.theta),
+                ou.clip * amplitude,
+                amplitude,
+                std,
+                space.low.shape[0] * math.log(std),
+            ]
+        )
+        # high - low in the space's dtype, as unscale_action subtracts them; float64 is exact for both
+        low, span = space.low.astype(np.float64), (space.high - space.low).astype(np.float64)
+        return ou_exploration_kernel, coefs, low, span
 
     def _store_transition(
         self,
@@ -485,8 +588,9 @@ class ReMASTER(OffPolicyAlgorithm):
             reward_ = self._vec_normalize_env.get_original_reward()
         else:
             self._last_original_obs, new_obs_, reward_ = self._last_obs, new_obs, reward
-        # The VecEnv already reset finished envs: the true next observation is in the info
-        next_obs = deepcopy(new_obs_)
+        # The VecEnv already reset finished envs: the true next observation is in the info (an array's
+        # copy() is deepcopy's result, at a tenth of its cost)
+        next_obs = new_obs_.copy() if isinstance(new_obs_, np.ndarray) else deepcopy(new_obs_)
         for i, done in enumerate(dones):
             if done and infos[i].get("terminal_observation") is not None:
                 terminal_obs = infos[i]["terminal_observation"]
@@ -501,7 +605,7 @@ class ReMASTER(OffPolicyAlgorithm):
             reward_,
             dones,
             infos,
-            rnn_state=tuple(tensor.cpu().numpy() for tensor in self._next_rollout_state),
+            rnn_state=state_arrays(self._next_rollout_state),
             episode_start=self._last_episode_starts,
             behaviour_log_prob=self._behaviour_log_prob,
         )
@@ -952,6 +1056,8 @@ class ReMASTER(OffPolicyAlgorithm):
             "_next_rollout_state",
             "_ou_noise",
             "_behaviour_log_prob",
+            "_noise_levels_cache",
+            "_exploration_cache",
             "target_policy",
         ]
 
