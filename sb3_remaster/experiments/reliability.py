@@ -433,7 +433,7 @@ def page_section(
         "compiled kernels (PyTorch float32), later runs use the kernels (float32, other rounding); the dynamics "
         "are chaotic, so each seed is an independent draw either way.",
     ]
-    lines += precursor_lines(root, protocol_root)
+    lines += precursor_lines(root, protocol_root, extra=list((diagnosed or {}).values()))
     for label, run_dir in (diagnosed or {}).items():
         timeline = collapse_timeline(run_dir)
         if not timeline:
@@ -457,13 +457,19 @@ def page_section(
     return lines + [""]
 
 
-def precursor_lines(root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT) -> list[str]:
+def precursor_lines(
+    root: Path = RELIABILITY_ROOT, protocol_root: Path = PROTOCOL_ROOT, extra: Sequence[Path] = ()
+) -> list[str]:
     """The page's table of ``precursor_auc``: the tags every run logged over the baseline's seeds, and
-    the update diagnostics over every run that logged them (any arm; a pooled, rougher measure)."""
+    the update diagnostics over every run of the study and the ``extra`` runs (reruns with the
+    diagnostics), any arm: a pooled, rougher measure, whose counts say how many collapses it has."""
     runs = run_dirs(root, protocol_root)
     baseline = [path for arm, _, path in runs if arm == "baseline"]
-    everything = [path for _, _, path in runs]
-    tables = [("the baseline's seeds", baseline, COMMON_TAGS), ("every run of the study", everything, DIAGNOSTIC_TAGS)]
+    everything = [path for _, _, path in runs] + list(extra)
+    tables = [
+        ("the baseline's seeds", baseline, COMMON_TAGS),
+        ("every run with the update diagnostics, any arm", everything, DIAGNOSTIC_TAGS),
+    ]
     lines = [
         "",
         "Which logged quantity tells that a collapse is coming: the AUC of each TensorBoard diagnostic for the dumps "
