@@ -206,24 +206,35 @@ def test_kernels_give_pytorchs_replay_and_gradients_in_float64(policy_kwargs):
             th.testing.assert_close(g_kernel, g_torch, rtol=1e-9, atol=1e-11)
 
 
-@pytest.mark.parametrize("dtype, rtol", [(th.float64, 1e-9), (th.float32, 2e-4)])
-def test_kernels_give_pytorchs_update(dtype, rtol):
-    """Whole updates (targets, both losses, both optimisers) on the same batches and noise draws."""
+def pytorch_and_kernel_models(dtype, **policy_kwargs):
+    """Two small trained models, cpu_kernels=False then True, in ``dtype`` (weights not yet shared)."""
     models = []
     for kernels in (False, True):
         model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=50, buffer_size=2000, batch_size=4,
-                         seed=0, policy_kwargs=dict(cpu_kernels=kernels, level_sizes=(20, 10)))
+                         seed=0, policy_kwargs=dict(cpu_kernels=kernels, **policy_kwargs))
         model.learn(total_timesteps=120)
         model.policy.to(dtype)
         models.append(model)
+    return models
+
+
+def batch_in_dtype(data, dtype):
+    """A sampled batch with its float fields and initial states in ``dtype``."""
+    return data._replace(**{name: getattr(data, name).to(dtype) for name in ("observations", "actions",
+                         "next_observations", "dones", "rewards", "mask", "behaviour_log_probs")},
+                         initial_states=tuple(s.to(dtype) for s in data.initial_states))
+
+
+@pytest.mark.parametrize("dtype, rtol", [(th.float64, 1e-9), (th.float32, 2e-4)])
+def test_kernels_give_pytorchs_update(dtype, rtol):
+    """Whole updates (targets, both losses, both optimisers) on the same batches and noise draws."""
+    models = pytorch_and_kernel_models(dtype, level_sizes=(20, 10))
     models[1].policy.load_state_dict(models[0].policy.state_dict())
     flat = th.nn.utils.parameters_to_vector
     for step in range(3):
         np.random.seed(step)
         data = models[0].replay_buffer.sample(4)
-        data = data._replace(**{name: getattr(data, name).to(dtype) for name in ("observations", "actions",
-                                "next_observations", "dones", "rewards", "mask", "behaviour_log_probs")},
-                             initial_states=tuple(s.to(dtype) for s in data.initial_states))
+        data = batch_in_dtype(data, dtype)
         for model in models:
             th.manual_seed(10 + step)  # the same neuronal noise draws in both
             model.gradient_step(data)
@@ -492,22 +503,14 @@ def test_lstm_without_kernels_stays_in_pytorch():
 def test_lstm_kernels_give_autograds_update(dtype, rtol):
     """Whole LSTM updates (the fast path: one batched replay with the training pass, the backward by
     hand) against the autograd path, on the same batches."""
-    models = []
-    for kernels in (False, True):
-        model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=50, buffer_size=2000, batch_size=4,
-                         seed=0, policy_kwargs=dict(cpu_kernels=kernels, rnn_type="lstm", level_sizes=(12,)))
-        model.learn(total_timesteps=120)
-        model.policy.to(dtype)
-        models.append(model)
+    models = pytorch_and_kernel_models(dtype, rnn_type="lstm", level_sizes=(12,))
     assert models[1].policy.hand_backward and not models[0].policy.hand_backward
     models[1].policy.load_state_dict(shaken(models[0].policy).state_dict())
     flat = th.nn.utils.parameters_to_vector
     for step in range(3):
         np.random.seed(step)
         data = models[0].replay_buffer.sample(4)
-        data = data._replace(**{name: getattr(data, name).to(dtype) for name in ("observations", "actions",
-                                "next_observations", "dones", "rewards", "mask", "behaviour_log_probs")},
-                             initial_states=tuple(s.to(dtype) for s in data.initial_states))
+        data = batch_in_dtype(data, dtype)
         before = flat(models[0].policy.parameters()).detach().clone()
         for model in models:
             model.gradient_step(data)
