@@ -213,7 +213,7 @@ def test_register_remaster_is_idempotent():
 
 def test_sampler_gives_valid_remaster_arguments():
     optuna = pytest.importorskip("optuna")
-    from sb3_remaster.zoo import convert_remaster_params, sample_remaster_params
+    from sb3_remaster.zoo import TIMESCALE_CHOICES, convert_remaster_params, sample_remaster_params
 
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     for _ in range(3):
@@ -226,8 +226,15 @@ def test_sampler_gives_valid_remaster_arguments():
             == 1.0 / trial.params["noise_efold_steps"]
         )
         assert convert_remaster_params(trial.params) == params  # what --trial-id loads
-        model = ReMASTER("MtsrnnPolicy", "Pendulum-v1", policy_kwargs=TINY_CORE, buffer_size=100, **params)
+        core = params.pop("policy_kwargs")
+        assert core["timescales"] == TIMESCALE_CHOICES[trial.params["timescales"]]
+        model = ReMASTER(
+            "MtsrnnPolicy", "Pendulum-v1", policy_kwargs={**TINY_CORE, **core}, buffer_size=100, **params
+        )
         assert model.batch_size == params["batch_size"]
+        assert tuple(model.policy.timescales) == core["timescales"]
+    with pytest.raises(ValueError, match="timescales must be one of"):
+        convert_remaster_params({"timescales": "3,9"})
 
 
 def test_zoo_train_and_enjoy(tmp_path):

@@ -50,6 +50,10 @@ DEFAULT_CONF_FILE = Path(__file__).resolve().parents[2] / "hyperparams" / f"{ALG
 SCRIPTS = ("train", "enjoy", "plot_train", "plot_from_file", "all_plots")
 
 
+# The sampler's choices of the MTSRNN's two timescales (lower level first); the paper's is "2,8"
+TIMESCALE_CHOICES = {"1,4": (1.0, 4.0), "2,4": (2.0, 4.0), "2,8": (2.0, 8.0), "2,16": (2.0, 16.0)}
+
+
 def _import_rl_zoo3() -> Any:
     try:
         import rl_zoo3.hyperparams_opt
@@ -89,9 +93,14 @@ def sample_remaster_params(trial: Any, n_actions: int, n_envs: int, additional_a
     The zoo's Optuna sampler for ReMASTER (``-optimize``): the two learning rates, the window
     (``sequence_length``) and number of windows per update (``batch_size``), ``rho_max``,
     ``train_freq`` (one gradient step per ``train_freq`` steps of each env), ``discount_k`` (the
-    per-level discounts 1 - K / tau), and the exploration: the OU amplitude above its floor, the
-    floor, and one e-folding time in env steps for both noise decays (``noise_schedule_unit="step"``,
-    so the tuned values carry over to a yml entry as they are).
+    per-level discounts 1 - K / tau), the exploration (the OU amplitude above its floor, the floor,
+    and one e-folding time in env steps for both noise decays, ``noise_schedule_unit="step"``, so
+    the tuned values carry over to a yml entry as they are), and the MTSRNN core's two parameters
+    that the paper's task fixed: the timescales of its two levels and the neuronal noise std.
+
+    The core's parameters come back as ``policy_kwargs``, which replace the yml entry's: this
+    sampler tunes the default MTSRNN policy, not the LSTM core. Batches stay at most 32 windows,
+    so that no trial costs more than ~8x the paper's update (the zoo runs trials one by one).
 
     :param trial: The Optuna trial.
     :param n_actions: Action dimensions (unused).
@@ -103,13 +112,16 @@ def sample_remaster_params(trial: Any, n_actions: int, n_envs: int, additional_a
         "learning_rate": trial.suggest_float("learning_rate", 3e-5, 3e-3, log=True),
         "actor_learning_rate": trial.suggest_float("actor_learning_rate", 1e-5, 1e-3, log=True),
         "sequence_length": trial.suggest_categorical("sequence_length", [10, 25, 50]),
-        "batch_size": trial.suggest_categorical("batch_size", [8, 16, 32, 64]),
+        "batch_size": trial.suggest_categorical("batch_size", [8, 16, 32]),
         "rho_max": trial.suggest_categorical("rho_max", [2.0, 4.0, 16.0, 64.0]),
         "train_freq": trial.suggest_categorical("train_freq", [1, 2, 4, 8]),
         "discount_k": trial.suggest_float("discount_k", 0.02, 0.32, log=True),
         "action_noise_scale": trial.suggest_float("action_noise_scale", 0.2, 1.0),
         "action_noise_floor": trial.suggest_categorical("action_noise_floor", [0.05, 0.1, 0.2]),
         "noise_efold_steps": trial.suggest_float("noise_efold_steps", 2e3, 5e5, log=True),
+        # Categorical choices must be plain values for Optuna's storage: "low,high" taus
+        "timescales": trial.suggest_categorical("timescales", list(TIMESCALE_CHOICES)),
+        "noise_std": trial.suggest_categorical("noise_std", [0.0, 0.05, 0.1, 0.2]),
     }
     return convert_remaster_params(params)
 
@@ -128,6 +140,16 @@ def convert_remaster_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     if efold is not None:
         hyperparams["noise_schedule_unit"] = "step"
         hyperparams["action_noise_decay"] = hyperparams["neuronal_noise_decay"] = 1.0 / float(efold)
+    core: dict[str, Any] = {}
+    if "timescales" in hyperparams:
+        timescales = hyperparams.pop("timescales")
+        if timescales not in TIMESCALE_CHOICES:
+            raise ValueError(f"timescales must be one of {list(TIMESCALE_CHOICES)}, got {timescales!r}")
+        core["timescales"] = TIMESCALE_CHOICES[timescales]
+    if "noise_std" in hyperparams:
+        core["noise_std"] = float(hyperparams.pop("noise_std"))
+    if core:
+        hyperparams["policy_kwargs"] = core
     return hyperparams
 
 
