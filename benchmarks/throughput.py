@@ -94,13 +94,13 @@ def reference_update_ms(model: ReMASTER, sizes, repeats: int) -> float:
     return 1e3 * timed(lambda: plain_update(net, optimizers, *args, data.behaviour_log_probs), repeats)
 
 
-def act_us(n_envs: int, repeats: int, cpu_kernels: bool) -> float:
+def act_us(n_envs: int, repeats: int, cpu_kernels: bool, rnn_type: str = "mtsrnn") -> float:
     model = ReMASTER(
         "MtsrnnPolicy",
         make_vec_env(ENV_ID, n_envs=n_envs, seed=0),
         learning_starts=10**9,
         seed=0,
-        policy_kwargs=dict(cpu_kernels=cpu_kernels),
+        policy_kwargs=dict(cpu_kernels=cpu_kernels, rnn_type=rnn_type),
     )
     model.learn(total_timesteps=10 * n_envs)  # sets up _last_obs and the rollout state
     return 1e6 * timed(lambda: model._sample_action(0, None, n_envs), repeats) / n_envs
@@ -236,6 +236,12 @@ def main() -> None:
     report("act_us", act_us(1, 20 * repeats, cpu_kernels=True), "us per env step (1 env)")
     report("act_pytorch_us", act_us(1, 20 * repeats, cpu_kernels=False), "us per env step (1 env, cpu_kernels=False)")
     report("act_us_8_envs", act_us(8, 5 * repeats, cpu_kernels=True), "us per env step (8 envs)")
+    report("act_lstm_us", act_us(1, 20 * repeats, cpu_kernels=True, rnn_type="lstm"), "us per env step (LSTM core)")
+    report(
+        "act_lstm_pytorch_us",
+        act_us(1, 20 * repeats, cpu_kernels=False, rnn_type="lstm"),
+        "us per env step (LSTM core, cpu_kernels=False)",
+    )
 
     # Collection without updates: what ReMASTER's step costs beside SB3 SAC's (MlpPolicy) in the
     # same loop; the rest of a step beyond acting and the env is storing and SB3's own loop

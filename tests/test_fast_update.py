@@ -278,6 +278,7 @@ def test_cpu_kernels_argument_is_checked():
         dict(),
         dict(level_sizes=(7,), timescales=(3.0,)),
         dict(level_sizes=(9, 6, 4), timescales=(1.0, 4.0, 16.0), noise_std=(0.3, 0.0, 0.1)),
+        dict(rnn_type="lstm", level_sizes=(7,)),
     ],
 )
 @pytest.mark.parametrize("n_envs", [1, 3])
@@ -317,13 +318,15 @@ def test_acting_with_the_step_kernel_gives_pytorchs_step(policy_kwargs, n_envs, 
     for state, copy in returned:
         for tensor, tensor_copy in zip(state, copy):
             assert th.equal(tensor, tensor_copy)
-    assert "_kernel_step_cache" in kernel_policy.core.__dict__  # the kernel path ran, ...
-    assert "_kernel_step_cache" not in torch_policy.core.__dict__  # ... and only there
+    cache = "_kernel_step_views" if policy_kwargs.get("rnn_type") == "lstm" else "_kernel_step_cache"
+    assert cache in kernel_policy.core.__dict__  # the kernel path ran, ...
+    assert cache not in torch_policy.core.__dict__  # ... and only there
 
 
-def test_acting_with_the_step_kernel_follows_the_weights():
+@pytest.mark.parametrize("policy_kwargs", [dict(level_sizes=(8, 4)), dict(rnn_type="lstm", level_sizes=(8,))])
+def test_acting_with_the_step_kernel_follows_the_weights(policy_kwargs):
     """Updates in place reach the step kernel; a move of the parameters' storage is picked up."""
-    torch_policy, kernel_policy = paired_policies(dict(level_sizes=(8, 4)), dtype=th.float32)
+    torch_policy, kernel_policy = paired_policies(policy_kwargs, dtype=th.float32)
     obs = np.random.default_rng(0).standard_normal((2, 12)).astype(np.float32)
     starts = np.array([True, False])
 

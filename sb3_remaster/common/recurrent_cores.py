@@ -670,7 +670,7 @@ class LSTMCore(RecurrentCore):
     #: compiled CPU kernels (``kernels.lstm_forward_kernel``, ``kernels.lstm_backward_kernel``), by
     #: the rule of ``MTSRNN.kernels``: None (default) on a CPU device, True always (an error off the
     #: CPU), False never (``nn.LSTM`` and autograd throughout, the reference; CUDA). Acting (one
-    #: step) stays in PyTorch. The policy sets it (``cpu_kernels``).
+    #: step, ``step_with_kernels``) runs the same forward kernel. The policy sets it (``cpu_kernels``).
     kernels: bool | None = None
     noise_free = True
 
@@ -830,11 +830,53 @@ class LSTMCore(RecurrentCore):
         block = (slice(first_step, first_step + seq_len), slice(first_column, first_column + batch_size))
         return tuple(np.ascontiguousarray(a) for a in (out_h[block], out_c[block], gates[(slice(None), *block)]))
 
+    def step_with_kernels(
+        self,
+        x: np.ndarray,
+        state: RNNState,
+        episode_starts: np.ndarray | None,
+        head_weight: th.Tensor,
+        head_bias: th.Tensor,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, RNNState]:
+        """
+        Acting: one step of ``forward`` for a batch of envs (``kernels.lstm_forward_kernel`` over a
+        window of one step) and an action head on ``h``, ``tanh(h @ head_weight.T + head_bias)``.
+
+        :param x: Observations (batch, input_dim), numpy.
+        :param state: ``(h, c)``, each (batch, hidden_size) on the CPU; left unchanged.
+        :param episode_starts: (batch,) bool, True where the state is zeroed before the step; None: none.
+        :param head_weight: (A, hidden_size), ``nn.Linear`` layout. :param head_bias: (A,).
+        :param deterministic: Ignored (the LSTM has no neuronal noise).
+        :return: The action means (batch, A), numpy in the parameters' dtype, and the new ``(h, c)``.
+        """
+        lstm = self.lstm
+        # numpy views of the parameters (updated in place by the optimisers); read again when a
+        # storage moves. The bias sum changes with every update, so it is taken per step
+        params = (lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0, head_weight, head_bias)
+        pointers = tuple(param.data_ptr() for param in params)
+        views = self.__dict__.get("_kernel_step_views")
+        if views is None or views[0] != pointers:
+            views = self._kernel_step_views = (pointers, tuple(param.detach().numpy() for param in params))
+        w_ih, w_hh, b_ih, b_hh, head_w, head_b = views[1]
+        dtype = w_hh.dtype
+        h0, c0 = (np.array(tensor.numpy(), dtype=dtype, order="C") for tensor in state)  # copies
+        if episode_starts is not None and episode_starts.any():
+            h0[episode_starts] = 0.0
+            c0[episode_starts] = 0.0
+        batch_size = h0.shape[0]
+        x_np = np.ascontiguousarray(x.reshape(1, batch_size, -1), dtype=dtype)
+        out_h, out_c, _ = self._run_forward_kernel(x_np, h0, c0, (w_ih, w_hh, b_ih + b_hh))
+        means = np.tanh(out_h[0] @ head_w.T + head_b)
+        return means, (th.from_numpy(out_h[0]), th.from_numpy(out_c[0]))
+
     def __getstate__(self) -> dict:
         state = super().__getstate__()
         state.pop("_kernel_last_forward", None)  # a cache (and large)
+        state.pop("_kernel_step_views", None)  # numpy views of the parameters: a copy would split them
         return state
 
     def _apply(self, fn, recurse=True):  # type: ignore[override]
         self.__dict__.pop("_kernel_last_forward", None)
+        self.__dict__.pop("_kernel_step_views", None)
         return super()._apply(fn, recurse)

@@ -449,8 +449,9 @@ class ReMASTERPolicy(BasePolicy):
         self, observation: np.ndarray, state: RNNState, episode_starts: np.ndarray
     ) -> tuple[np.ndarray, RNNState] | None:
         """
-        ``act`` on the MTSRNN's compiled step (``MTSRNN.step_with_kernels``) where its kernel path is
-        on: the same maths and noise draws, numpy throughout (so no inference mode to enter).
+        ``act`` on the core's compiled step (``MTSRNN.step_with_kernels``, ``LSTMCore.step_with_kernels``)
+        where its kernel path is on: the same maths and noise draws, numpy throughout (so no inference
+        mode to enter).
 
         :param observation: (n_envs, *obs_shape)
         :param state: State before this step, each tensor (n_envs, size_i).
@@ -460,7 +461,7 @@ class ReMASTERPolicy(BasePolicy):
             None where the policy does not act on the kernels.
         """
         core = self.core
-        if not isinstance(core, MTSRNN):
+        if not isinstance(core, (MTSRNN, LSTMCore)):
             return None
         head = self.action_head
         weight = head.weight
