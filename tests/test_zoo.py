@@ -276,3 +276,24 @@ def test_zoo_train_and_enjoy(tmp_path):
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert "Episode Length 200" in result.stdout
+
+
+def test_tuning_script_runs_the_zoos_optuna_resumably(tmp_path):
+    """benchmarks/tune_pomdp.sh: the zoo's -optimize with ReMASTER's sampler, into an SQLite study
+    that a second call goes on with up to the total number of trials."""
+    optuna = pytest.importorskip("optuna")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "TUNING_DIR": str(tmp_path), "PYTHON": sys.executable}
+    command = [
+        "bash", str(REPO / "benchmarks" / "tune_pomdp.sh"), "PendulumNoVel-v1", "400", "1",
+        "-params", "learning_starts:100", "buffer_size:1000",
+    ]  # fmt: skip
+    for total in ("1", "2"):
+        command[4] = total
+        result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    study = optuna.load_study(
+        study_name="remaster_PendulumNoVel-v1", storage=f"sqlite:///{tmp_path}/remaster_PendulumNoVel-v1.db"
+    )
+    complete = [trial for trial in study.trials if trial.state == optuna.trial.TrialState.COMPLETE]
+    assert len(complete) == 2 and all(np.isfinite(trial.value) for trial in complete)
+    assert {"timescales", "noise_std", "noise_efold_steps"} <= set(complete[0].params)
