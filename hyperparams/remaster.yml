@@ -3,13 +3,13 @@
 # (or pass this file to the zoo with --conf-file). Keys are ReMASTER's constructor arguments plus
 # the zoo's own (n_timesteps, n_envs, normalize, env_wrapper, policy_kwargs as a string, ...).
 #
-# NOT TUNED: these are starting points. Everything not given is the paper's setting (critic/actor
-# learning rates 3e-4/1e-4, 16 windows of 25 steps, an update every 2 steps, K = 0.16, rho_max 16,
+# Only PendulumNoVel-v1 is tuned; the other entries are starting points. Everything not given is
+# the paper's setting (critic/actor learning rates 3e-4/1e-4, 16 windows of 25 steps, an update every 2 steps, K = 0.16, rho_max 16,
 # OU noise 0.75 above a 0.1 floor, neuronal noise std 0.2, MTSRNN levels (100, 50) with tau (2, 8)).
 # The paper's noise schedules decay per episode at 1/3000, right for its 12,000-episode runs and
 # too slow for a 100k-step gym task; here they decay per env step (noise_schedule_unit: step) with
 # an e-folding time of about a quarter of n_timesteps (action_noise_decay = 1 / e-folding steps).
-# Tune with: python -m sb3_remaster.zoo train --algo remaster --env ENV_ID -optimize ...
+# Tune with: benchmarks/tune_pomdp.sh ENV_ID STEPS TRIALS (the zoo's -optimize, resumable).
 # The LSTM core: -params policy_kwargs:"dict(rnn_type='lstm')".
 
 # Any env without an entry below
@@ -20,15 +20,30 @@ default:
   action_noise_decay: !!float 4e-6
   neuronal_noise_decay: !!float 4e-6
 
-# 200 steps per episode, angular velocity masked (rl_zoo3's NoVel wrapper)
+# 200 steps per episode, angular velocity masked (rl_zoo3's NoVel wrapper).
+# TUNED for the MTSRNN: the best of 20 trials of the zoo's Optuna at 40k steps (trial 8, -136),
+#   OMP_NUM_THREADS=1 benchmarks/tune_pomdp.sh PendulumNoVel-v1 40000 20
+# (study: benchmarks/results/tuning/remaster_PendulumNoVel-v1.db). The decays are 1 / 158,597 steps
+# (noise_efold_steps). Its LSTM core (benchmarks/pomdp.py's remaster-lstm) takes these values too,
+# with its own policy_kwargs.
 PendulumNoVel-v1:
   normalize: true
   n_timesteps: !!float 1e5
   policy: 'MtsrnnPolicy'
   buffer_size: 100000
+  learning_rate: !!float 3.6957993604177136e-4
+  actor_learning_rate: !!float 9.094941216081253e-5
+  sequence_length: 50
+  batch_size: 8
+  rho_max: 2.0
+  train_freq: 1
+  discount_k: 0.037301988757234436
+  action_noise_scale: 0.8527062626041171
+  action_noise_floor: 0.2
   noise_schedule_unit: step
-  action_noise_decay: !!float 4e-5
-  neuronal_noise_decay: !!float 4e-5
+  action_noise_decay: !!float 6.305277534515236e-6
+  neuronal_noise_decay: !!float 6.305277534515236e-6
+  policy_kwargs: "dict(timescales=(2.0, 4.0), noise_std=0.0)"
 
 # 999 steps per episode, sparse reward at the goal, velocity masked
 MountainCarContinuousNoVel-v0:

@@ -1,0 +1,15 @@
+!!python/object/apply:collections.OrderedDict
+- - - action_noise_decay
+    - 4.0e-05
+  - - buffer_size
+    - 100000
+  - - n_timesteps
+    - 100000.0
+  - - neuronal_noise_decay
+    - 4.0e-05
+  - - noise_schedule_unit
+    - step
+  - - normalize
+    - true
+  - - policy
+    - MtsrnnPolicy
