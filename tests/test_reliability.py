@@ -169,3 +169,19 @@ def test_precursor_auc_finds_a_diagnostic_that_rises_before_each_collapse(tmp_pa
     assert n_before == 15 and n_high > 100
     assert auc > 0.8
     assert 0.3 < result["train/noise"][0] < 0.7
+
+
+def test_an_arm_stops_at_two_collapsed_seeds_or_one_below_the_target():
+    from sb3_remaster.experiments.reliability import arm_stop_reason
+
+    def row(seed, final="", collapses=0, arm="target_network"):
+        return {"arm": arm, "seed": seed, "final_success": final, "collapses": collapses}
+
+    assert arm_stop_reason("target_network", []) is None
+    going = [row(4, "0.9990"), row(3, "", 1), row(1), row(0, "0.5", 2, arm="baseline")]
+    assert arm_stop_reason("target_network", going) is None  # one collapse, the other arm's rows ignored
+    assert "2 of its seeds collapsed" in arm_stop_reason("target_network", [*going, row(1, "", 1)])
+    reason = arm_stop_reason("target_network", [row(4, "0.9990"), row(3, "0.9100")])
+    assert reason is not None and "seed 3 finished phase 1 at 0.910" in reason
+    assert arm_stop_reason("target_network", [row(3, "0.9500")]) is None  # the target itself passes
+    assert arm_stop_reason("baseline", [row(1, "0.4", 2, arm="baseline")] * 3) is None  # runs every seed

@@ -8,8 +8,9 @@ whose first seeds may stay under ``results/protocol/remaster/``.
 
 A **collapse** (the issue's definition): the 100-episode success rate falls from >= 0.75 to < 0.25
 within 150 episodes; a seed of an arm other than the baseline is stopped at its first collapse,
-which decides it (``stop_at_collapse``). ``summarize`` writes ``summary.csv`` (``SUMMARY_COLUMNS``) and ``fisher_exact``
-compares an arm's collapse count with the baseline's.
+which decides it (``stop_at_collapse``); an arm stops once two of its seeds collapsed or one
+finished below 0.95 (``arm_stop_reason``). ``summarize`` writes ``summary.csv``
+(``SUMMARY_COLUMNS``) and ``fisher_exact`` compares an arm's collapse count with the baseline's.
 
     python -m sb3_remaster.experiments.reliability arms
     python -m sb3_remaster.experiments.reliability run --arm target_network --seed 4
@@ -45,6 +46,9 @@ PHASE1 = make_protocol(episodes=[12_000], sequences=["RGB"], decay_episodes=[300
 
 #: An arm other than the baseline is stopped once this many of its seeds have collapsed (issue 16)
 STOP_AFTER_COLLAPSED_SEEDS = 2
+#: The study looks for an arm with every seed at or above this final success and no collapse; one
+#: seed finished below it also stops an arm, which can then no longer give 6 of 6
+TARGET_SUCCESS = 0.95
 #: The episodes a collapse ending at the newest episode can span: the success window plus ``within``
 COLLAPSE_SPAN = 100 + 150
 
@@ -486,6 +490,30 @@ def precursor_lines(
     return lines
 
 
+def arm_stop_reason(arm: str, rows: Sequence[Mapping[str, Any]]) -> str | None:
+    """
+    Why the study runs no further seeds of ``arm`` (None: it goes on): two of its seeds collapsed
+    (``STOP_AFTER_COLLAPSED_SEEDS``), or one finished phase 1 below ``TARGET_SUCCESS``, so that the
+    arm can no longer give every seed at >= 0.95 without a collapse. The baseline runs every seed.
+
+    :param arm: The arm's name.
+    :param rows: ``summarize``'s rows (other arms' rows are ignored).
+    """
+    if arm == "baseline":
+        return None
+    rows = [row for row in rows if row["arm"] == arm]
+    collapsed = arm_counts(rows, finished_only=False).get(arm, (0, 0))[0]
+    if collapsed >= STOP_AFTER_COLLAPSED_SEEDS:
+        return f"{collapsed} of its seeds collapsed (the study stops an arm at {STOP_AFTER_COLLAPSED_SEEDS})"
+    low = [row for row in rows if row["final_success"] != "" and float(row["final_success"]) < TARGET_SUCCESS]
+    if low:
+        return (
+            f"seed {low[0]['seed']} finished phase 1 at {float(low[0]['final_success']):.3f} < {TARGET_SUCCESS}, "
+            "so the arm cannot give every seed at >= 0.95"
+        )
+    return None
+
+
 # ----- command line --------------------------------------------------------------------------------
 def _run(args: argparse.Namespace) -> None:
     from sb3_remaster.experiments.runner import run_experiment
@@ -493,9 +521,9 @@ def _run(args: argparse.Namespace) -> None:
     arm = get_arm(args.arm)
     for seed in parse_seeds(args.seeds):
         rows = [row for row in summarize(Path(args.root), Path(args.protocol_root)) if row["arm"] == arm.name]
-        collapsed = arm_counts(rows, finished_only=False).get(arm.name, (0, 0))[0]
-        if arm.name != "baseline" and collapsed >= STOP_AFTER_COLLAPSED_SEEDS:  # the baseline runs every seed
-            print(f"{arm.name}: stopped, {collapsed} of its seeds collapsed (the study stops an arm at 2)")
+        reason = arm_stop_reason(arm.name, rows)
+        if reason is not None:
+            print(f"{arm.name}: stopped, {reason}")
             break
         seed_row = next((row for row in rows if row["seed"] == seed), None)
         if arm.name != "baseline" and seed_row is not None and int(seed_row["collapses"]) > 0:
