@@ -1,0 +1,11 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - remaster
+  - - benchmark
+    - remaster-lstm
+  - - env
+    - PendulumNoVel-v1
+  - - n_timesteps
+    - 100000
+  - - seed
+    - 2
