@@ -104,6 +104,8 @@ class RecurrentCore(nn.Module):
     state_names: tuple[str, ...]
     #: Whether ``sequence_gradients`` is implemented (a backward by hand instead of autograd).
     has_sequence_gradients: bool = False
+    #: Whether ``step_with_kernels`` is implemented (acting on compiled CPU kernels).
+    has_step_kernel: bool = False
     #: Whether the core never has neuronal noise, so that a pass over a window from a state always
     #: gives the same outputs (``ReMASTERPolicy.replay`` then reuses pass A as the training pass).
     #: False for the MTSRNN even where its noise is off, so that its passes stay as they are.
@@ -152,6 +154,29 @@ class RecurrentCore(nn.Module):
         """
         raise NotImplementedError(f"{type(self).__name__} has no hand-written backward; use autograd")
 
+    def step_with_kernels(
+        self,
+        x: np.ndarray,
+        state: RNNState,
+        episode_starts: np.ndarray | None,
+        head_weight: th.Tensor,
+        head_bias: th.Tensor,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, RNNState]:
+        """
+        Acting on the compiled kernels (cores with ``has_step_kernel``): one step of ``forward`` for
+        a batch of envs and the action head on level 1's output, ``tanh(out_1 @ head_weight.T +
+        head_bias)``.
+
+        :param x: Observations (batch, input_dim), numpy.
+        :param state: The state before the step, each tensor (batch, size) on the CPU; left unchanged.
+        :param episode_starts: (batch,) bool, True where the state is zeroed before the step; None: none.
+        :param head_weight: (A, size_1), ``nn.Linear`` layout. :param head_bias: (A,).
+        :param deterministic: Switch the neuronal noise off.
+        :return: The action means (batch, A), numpy in the parameters' dtype, and the new state.
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no acting kernel; use forward")
+
     def forward(
         self,
         x: th.Tensor,
@@ -185,6 +210,7 @@ class MTSRNN(RecurrentCore):
     """
 
     has_sequence_gradients = True
+    has_step_kernel = True
     #: Run the no-grad passes over windows (the replay passes), ``sequence_gradients`` and the acting
     #: step (``step_with_kernels``) through the compiled CPU kernels of ``sb3_remaster.common.kernels``:
     #: None (default) on a CPU device,
@@ -673,6 +699,7 @@ class LSTMCore(RecurrentCore):
     #: step, ``step_with_kernels``) runs the same forward kernel. The policy sets it (``cpu_kernels``).
     kernels: bool | None = None
     noise_free = True
+    has_step_kernel = True
 
     def __init__(self, input_dim: int, hidden_size: int = 75, timescale: float = 4.0) -> None:
         super().__init__()

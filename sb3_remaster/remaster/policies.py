@@ -47,7 +47,7 @@ class ReMASTERPolicy(BasePolicy):
         (``RecurrentCore.has_sequence_gradients``: the MTSRNN, and the LSTM on the CPU kernels; same
         gradients as autograd, faster); False uses autograd, the reference.
     :param cpu_kernels: Run the core's no-grad passes over windows (the replay passes) and its
-        hand-written backward, and the MTSRNN's acting step, through compiled CPU kernels (numba,
+        hand-written backward, and the core's acting step, through compiled CPU kernels (numba,
         ``sb3_remaster.common.kernels``; compiled on first use and cached on disk): None (default)
         whenever the policy is on the CPU, True always (an error off the CPU), False never (PyTorch
         throughout: the reference, and the path on CUDA). The LSTM's acting step stays in PyTorch,
@@ -461,7 +461,7 @@ class ReMASTERPolicy(BasePolicy):
             None where the policy does not act on the kernels.
         """
         core = self.core
-        if not isinstance(core, (MTSRNN, LSTMCore)):
+        if not core.has_step_kernel:
             return None
         head = self.action_head
         weight = head.weight
