@@ -185,3 +185,69 @@ def test_an_arm_stops_at_two_collapsed_seeds_or_one_below_the_target():
     assert reason is not None and "seed 3 finished phase 1 at 0.910" in reason
     assert arm_stop_reason("target_network", [row(3, "0.9500")]) is None  # the target itself passes
     assert arm_stop_reason("baseline", [row(1, "0.4", 2, arm="baseline")] * 3) is None  # runs every seed
+
+
+# Small runs of the arm, as tests/test_experiments.py shrinks them
+TINY_RUN = {
+    "policy.level_sizes": [8, 4],
+    "lstm:policy.level_sizes": [8],
+    "buffer_size": 3000,
+    "learning_starts": 24,
+    "batch_size": 4,
+    "sequence_length": 8,
+    "env.max_episode_steps": 24,
+}
+
+
+def test_relearn_extends_the_arms_finished_remaster_runs_and_runs_the_other_variants(tmp_path):
+    from sb3_remaster.experiments.protocol import make_protocol
+    from sb3_remaster.experiments.reliability import relearn
+    from sb3_remaster.experiments.run_dir import RunDir, read_episode_log
+    from sb3_remaster.experiments.runner import run_experiment
+
+    arm = ARMS["original_replay"]
+    phase1 = make_protocol([3], sequences=["RGB"], decay_episodes=[30])
+    protocol = make_protocol([3, 2], sequences=["RGB", "GBR"], decay_episodes=[30, 10])
+    # the 153 rows held back would be more than these runs store
+    tiny = {**TINY_RUN, "replay_buffer_kwargs": {"pad_episodes": True, "unsampled_newest": 8}}
+    overrides = {**arm.overrides, **tiny}
+    root = tmp_path / "reliability"
+    finished = run_experiment("remaster", 0, root / arm.name, protocol=phase1, overrides=overrides)
+    phase1_rows = (finished.run_dir / "episodes.csv").read_text().splitlines()
+    # seed 1's phase 1 is unfinished (stopped after one episode's worth of steps)
+    run_experiment("remaster", 1, root / arm.name, protocol=phase1, overrides=overrides, stop_at_timesteps=30)
+    lines = []
+    results = relearn(
+        arm.name, [0, 1], ["remaster", "lstm"], root, tmp_path / "none", protocol, tiny, lines.append
+    )
+    assert [(r.run_dir.parent.name, r.run_dir.name, r.status) for r in results] == [
+        ("remaster", "seed_0", "finished"),
+        ("lstm", "seed_0", "finished"),
+        ("lstm", "seed_1", "finished"),
+    ]
+    assert any("remaster seed 1: phase 1 unfinished" in line for line in lines)
+    # seed 0's phase 1 is kept as it was, phase 2 added after it; the LSTM ran both phases with the arm's change
+    rows = (finished.run_dir / "episodes.csv").read_text().splitlines()
+    assert rows[: len(phase1_rows)] == phase1_rows and len(rows) == len(phase1_rows) + 2
+    lstm_dir = RunDir(root / arm.name / "lstm" / "seed_0")
+    assert list(read_episode_log(lstm_dir.episodes_path)["phase"]) == [1, 1, 1, 2, 2]
+    config = lstm_dir.read_config()
+    assert config["model_kwargs"]["pass_b_from_stored_state"] is True
+    assert config["model_kwargs"]["replay_buffer_kwargs"]["pad_episodes"] is True
+    # the study's phase-1 summary still sees only ReMASTER's runs
+    assert {(row["arm"], row["seed"]) for row in summarize(root, tmp_path / "none")} == {
+        ("original_replay", 0),
+        ("original_replay", 1),
+    }
+
+
+def test_relearn_refuses_a_stopped_arm_and_unknown_variants(tmp_path):
+    from sb3_remaster.experiments.reliability import relearn
+
+    with pytest.raises(ValueError, match="unknown variant 'nope'"):
+        relearn("original_replay", [0], ["nope"], tmp_path, tmp_path)
+    with pytest.raises(ValueError, match="arm must be one of"):
+        relearn("nope", [0], ["remaster"], tmp_path, tmp_path)
+    write_run(tmp_path / "target_network/remaster/seed_0", [1] * 10_000 + [0] * 2_000)  # finished below 0.95
+    with pytest.raises(ValueError, match="arm 'target_network' is stopped"):
+        relearn("target_network", [1], ["remaster"], tmp_path, tmp_path / "none")

@@ -15,6 +15,10 @@ finished below 0.95 (``arm_stop_reason``). ``summarize`` writes ``summary.csv``
     python -m sb3_remaster.experiments.reliability arms
     python -m sb3_remaster.experiments.reliability run --arm target_network --seed 4
     python -m sb3_remaster.experiments.reliability summary
+    python -m sb3_remaster.experiments.reliability relearn --arm original_replay --seeds 0-3
+
+``relearn`` is step 3 of the issue: the full relearning protocol (RGB -> GBR -> BGR) with an arm's
+change, for ReMASTER, ReMASTER-det. and the LSTM, into ``results/reliability/<arm>/<variant>/``.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from sb3_remaster.experiments.protocol import make_protocol, parse_seeds
+from sb3_remaster.experiments.protocol import PAPER_PROTOCOL, Protocol, make_protocol, parse_names, parse_seeds
 from sb3_remaster.experiments.reporting import (
     FINAL_EPISODES,
     final_success,
@@ -514,6 +518,78 @@ def arm_stop_reason(arm: str, rows: Sequence[Mapping[str, Any]]) -> str | None:
     return None
 
 
+# ----- relearning with an arm's change -------------------------------------------------------------
+#: The variants whose relearning the issue asks for, with an arm's change
+RELEARN_VARIANTS = ("remaster", "remaster-det", "lstm")
+
+
+def relearn(
+    arm_name: str,
+    seeds: Sequence[int],
+    variants: Sequence[str] = RELEARN_VARIANTS,
+    root: Path = RELIABILITY_ROOT,
+    protocol_root: Path = PROTOCOL_ROOT,
+    protocol: Protocol = PAPER_PROTOCOL,
+    overrides: Mapping[str, Any] | None = None,
+    log: Any = print,
+) -> list[Any]:
+    """
+    Run ``protocol`` (the paper's relearning protocol) with an arm's change for each seed and
+    variant, seed by seed, into ``root/<arm>/<variant>/seed_<N>``; every run goes to the end of the
+    protocol (no stop at a collapse: the relearning curves are the result).
+
+    ReMASTER's phase-1 runs of the study are in that place already: a finished one is extended in
+    place (the runner's extension: phase 2 starts from the phase-1 model with its optimiser state;
+    the buffer is emptied and the noise restarts at a phase start anyway), so its phase 1 is not run
+    again. A ReMASTER seed whose phase 1 is unfinished, or was stopped at a collapse, is skipped:
+    ``run`` decides it first. A seed with no run yet gets the whole protocol, and its phase 1
+    counts in the study as any other.
+
+    :param arm_name: An arm of ``ARMS``; one that ``arm_stop_reason`` stopped is refused.
+    :param seeds: Seeds, run in this order, each for every variant.
+    :param variants: Experiment variants (``sb3_remaster.experiments.VARIANTS``).
+    :param root: The study's results.
+    :param protocol_root: The baseline seeds of the reproduction (for the arm's stop rule).
+    :param protocol: The phases; its phase 1 must be the study's (``PHASE1``) to extend its runs.
+    :param overrides: Runner overrides over the arm's (tests shrink the runs with them).
+    :param log: Where progress lines go.
+    :return: The ``RunResult`` of each run started, in order; an interrupted run ends the loop.
+    """
+    from sb3_remaster.experiments.runner import run_experiment
+    from sb3_remaster.experiments.variants import get_variant
+
+    arm = get_arm(arm_name)
+    for variant in variants:
+        get_variant(variant)  # an unknown name fails before anything runs
+    rows = [row for row in summarize(root, protocol_root) if row["arm"] == arm.name]
+    reason = arm_stop_reason(arm.name, rows)
+    if reason is not None:
+        raise ValueError(f"arm {arm.name!r} is stopped ({reason}); relearning is for an arm still in the running")
+    results = []
+    for seed in seeds:
+        for variant in variants:
+            run_dir = root / arm.name / variant / f"seed_{seed}"
+            started = RunDir(run_dir).episodes_path.exists()
+            if variant == "remaster" and started and len(phase1_success(run_dir)) < protocol.phases[0].episodes:
+                log(f"{arm.name} remaster seed {seed}: phase 1 unfinished or stopped; decide it with `run` first")
+                continue
+            result = run_experiment(
+                variant,
+                seed,
+                root / arm.name,
+                protocol=protocol,
+                overrides={**arm.overrides, **(overrides or {})},
+                torch_threads=1,
+                handle_signals=True,
+            )
+            results.append(result)
+            done = f"{result.status}, {result.episodes} episodes, {result.seconds:.0f} s"
+            log(f"{arm.name} {variant} seed {seed}: {done}")
+            if result.status == "interrupted":
+                return results
+    return results
+
+
 # ----- command line --------------------------------------------------------------------------------
 def _run(args: argparse.Namespace) -> None:
     from sb3_remaster.experiments.runner import run_experiment
@@ -561,7 +637,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     run.add_argument("--arm", required=True, help=f"one of {', '.join(ARMS)}")
     run.add_argument("--seeds", "--seed", required=True, help="e.g. 4 or 0-5 or 1,3,4")
     summary = commands.add_parser("summary", help="write ROOT/summary.csv and print it")
-    for sub in (run, summary):
+    again = commands.add_parser(
+        "relearn", help="the full relearning protocol with an arm's change (extends its ReMASTER phase-1 runs)"
+    )
+    again.add_argument("--arm", required=True, help=f"one of {', '.join(ARMS)}")
+    again.add_argument("--seeds", "--seed", required=True, help="e.g. 0-3 (each seed runs every variant)")
+    again.add_argument(
+        "--variants", default=",".join(RELEARN_VARIANTS), help="comma-separated variants (default %(default)s)"
+    )
+    for sub in (run, summary, again):
         sub.add_argument("--root", default=str(RELIABILITY_ROOT), help="the study's results (default %(default)s)")
         sub.add_argument("--protocol-root", default=str(PROTOCOL_ROOT), help="baseline seeds of the reproduction")
     args = parser.parse_args(argv)
@@ -570,6 +654,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             print(f"{arm.name:18s} {arm.change}; overrides {dict(arm.overrides) or '{}'}")
     elif args.command == "run":
         _run(args)
+    elif args.command == "relearn":
+        seeds, variants = parse_seeds(args.seeds), parse_names(args.variants)
+        relearn(args.arm, seeds, variants, Path(args.root), Path(args.protocol_root))
     else:
         _summary(args)
 
