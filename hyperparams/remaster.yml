@@ -45,12 +45,16 @@ PendulumNoVel-v1:
   neuronal_noise_decay: !!float 6.305277534515236e-6
   policy_kwargs: "dict(timescales=(2.0, 4.0), noise_std=0.0)"
 
-# 999 steps per episode, sparse reward at the goal, velocity masked
+# 999 steps per episode, sparse reward at the goal, velocity masked. Not tuned. The actor follows
+# the low level's TD error, and the paper's K = 0.16 gives that level gamma 0.92 (a ~12-step
+# horizon), while the goal's reward comes 100+ steps after the car starts to swing (the zoo's
+# ppo_lstm entry has gamma 0.9999): K = 0.01 gives gamma (0.995, 0.99875) with tau (2, 8).
 MountainCarContinuousNoVel-v0:
   normalize: true
   n_timesteps: !!float 3e5
   policy: 'MtsrnnPolicy'
   buffer_size: 300000
+  discount_k: 0.01
   noise_schedule_unit: step
   action_noise_decay: !!float 1.3e-5
   neuronal_noise_decay: !!float 1.3e-5
