@@ -121,8 +121,9 @@ def test_page_section_lists_every_seed_and_tests_each_arm(tmp_path):
     write_run(tmp_path / "results/reliability/target_network/remaster/seed_3", [1] * 500 + [0] * 400)
     write_run(tmp_path / "results/reliability/target_network/remaster/seed_4", [1] * 900)
     text = "\n".join(page_section(tmp_path / "results/reliability", tmp_path / "protocol"))
-    assert "| baseline | 3 / 3 | - |" in text
-    assert f"| target_network | 1 / 4 | {fisher_exact(1, 3, 3, 0):.3g} |" in text
+    assert "| baseline | 3 / 3 | - | 0.000 (3) | 0 / 3 | - |" in text
+    # three finished seeds at 1.0 against three at 0.0: the exact U test's smallest two-sided p, 2 / C(6, 3)
+    assert f"| target_network | 1 / 4 | {fisher_exact(1, 3, 3, 0):.3g} | 1.000 (3) | 3 / 3 | {2 / 20:.3g} |" in text
     assert text.count("| target_network | ") == 6  # five seeds and the count
     assert (tmp_path / "results/reliability/summary.csv").exists()
 

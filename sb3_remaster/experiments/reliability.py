@@ -214,6 +214,26 @@ def write_summary(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
     write_csv(path, rows, SUMMARY_COLUMNS)
 
 
+def final_successes(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[float]]:
+    """Per arm, the final success of each seed that finished phase 1 (``summarize``'s rows)."""
+    finals: dict[str, list[float]] = {}
+    for row in rows:
+        if row["final_success"] != "":
+            finals.setdefault(row["arm"], []).append(float(row["final_success"]))
+    return finals
+
+
+def final_success_test(arm: Sequence[float], baseline: Sequence[float]) -> float | None:
+    """Two-sided exact Mann-Whitney U test of an arm's final successes against the baseline's
+    (scipy); ``None`` without a seed on either side. Unlike the collapse counts it also sees a seed
+    that declined without collapsing, and six seeds a side can give p < 0.01."""
+    if not arm or not baseline:
+        return None
+    from scipy.stats import mannwhitneyu
+
+    return float(mannwhitneyu(arm, baseline, alternative="two-sided", method="exact").pvalue)
+
+
 def fisher_exact(a: int, b: int, c: int, d: int) -> float:
     """
     Two-sided Fisher exact test of the 2x2 table [[a, b], [c, d]] (e.g. collapsed / not collapsed
@@ -412,7 +432,7 @@ def page_section(
         except ValueError:
             return str(path)
 
-    lines = ["## Why agents collapse: the reliability study (in progress)", ""]
+    lines = ["## Why agents collapse: the reliability study", ""]
     lines += [
         "Phase 1 at the paper's settings with one change per arm (`python -m sb3_remaster.experiments.reliability "
         "arms`); a collapse: the 100-episode success falls from >= 0.75 to < 0.25 within 150 episodes. Every seed "
@@ -429,12 +449,24 @@ def page_section(
         lines.append("| " + " | ".join(str(cell) for cell in cells) + f" | {'-' if first == '' else first} |")
     counts = arm_counts(rows)
     base = counts.get("baseline", (0, 0))
-    lines += ["", "Of the decided seeds (finished phase 1, or stopped at a collapse):", ""]
-    lines += ["| arm | seeds collapsed / seeds | Fisher exact p against the baseline (two-sided) |"]
-    lines += ["|---|---|---|"]
+    finals = final_successes(rows)
+    lines += [
+        "",
+        "Of the decided seeds (finished phase 1, or stopped at a collapse): the collapse counts with a Fisher exact "
+        f"test, and of the finished seeds the final success, the seeds at >= {TARGET_SUCCESS} and an exact "
+        "Mann-Whitney U test of the final success (both two-sided, against the baseline):",
+        "",
+        "| arm | seeds collapsed / seeds | Fisher p | final success, mean (n) | seeds >= 0.95 | Mann-Whitney p |",
+        "|---|---|---|---|---|---|",
+    ]
     for arm, (collapsed, total) in counts.items():
         test = fisher_exact(collapsed, total - collapsed, base[0], base[1] - base[0])
-        lines.append(f"| {arm} | {collapsed} / {total} | {'-' if arm == 'baseline' else f'{test:.3g}'} |")
+        values = finals.get(arm, [])
+        mean = f"{np.mean(values):.3f} ({len(values)})" if values else "-"
+        reached = f"{sum(v >= TARGET_SUCCESS for v in values)} / {len(values)}" if values else "-"
+        ranks = final_success_test(values, finals.get("baseline", [])) if arm != "baseline" else None
+        cells = [arm, f"{collapsed} / {total}", "-" if arm == "baseline" else f"{test:.3g}", mean, reached]
+        lines.append("| " + " | ".join(cells) + f" | {'-' if ranks is None else f'{ranks:.3g}'} |")
     lines += [
         "",
         "Seeds run on different code paths are not paired trajectories: seeds 0-4 of the baseline ran before the "
