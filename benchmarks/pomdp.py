@@ -279,6 +279,7 @@ def plot(csv_path: Path, png_path: Path) -> None:
     envs += sorted({row["env"] for row in rows} - set(envs))
     algos = [a for a in ALGOS if any(row["algo"] == a for row in rows)]
     algos += sorted({row["algo"] for row in rows} - set(algos))
+    colours = {algo: f"C{i}" for i, algo in enumerate(algos)}  # the same colour in every panel
     figure, axes = plt.subplots(1, len(envs), figsize=(5.0 * len(envs), 3.8), squeeze=False)
     for ax, env_id in zip(axes[0], envs):
         for algo in algos:
@@ -297,13 +298,13 @@ def plot(csv_path: Path, png_path: Path) -> None:
             returns = np.array([[points[i][1] for i in range(length)] for points in curves.values()])
             mean = returns.mean(0)
             sem = returns.std(0, ddof=1) / math.sqrt(len(returns)) if len(returns) > 1 else np.zeros(length)
-            (line,) = ax.plot(steps, mean, label=f"{algo} ({len(returns)} seeds)")
-            ax.fill_between(steps, mean - sem, mean + sem, color=line.get_color(), alpha=0.25, linewidth=0)
+            ax.plot(steps, mean, color=colours[algo], label=f"{algo} ({len(returns)} seeds)")
+            ax.fill_between(steps, mean - sem, mean + sem, color=colours[algo], alpha=0.25, linewidth=0)
+        ax.legend(fontsize="small")  # per panel: the seed counts differ
         ax.set_title(env_id)
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("evaluation return")
-    axes[0][0].legend(fontsize="small")
     figure.suptitle("Deterministic evaluation return, mean $\\pm$ S.E.M. over seeds", fontsize="medium")
     figure.tight_layout()
     png_path.parent.mkdir(parents=True, exist_ok=True)
