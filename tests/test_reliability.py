@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from test_experiments import TINY
 
 from sb3_remaster.experiments.reliability import (
     ARMS,
@@ -188,18 +189,6 @@ def test_an_arm_stops_at_two_collapsed_seeds_or_one_below_the_target():
     assert arm_stop_reason("baseline", [row(1, "0.4", 2, arm="baseline")] * 3) is None  # runs every seed
 
 
-# Small runs of the arm, as tests/test_experiments.py shrinks them
-TINY_RUN = {
-    "policy.level_sizes": [8, 4],
-    "lstm:policy.level_sizes": [8],
-    "buffer_size": 3000,
-    "learning_starts": 24,
-    "batch_size": 4,
-    "sequence_length": 8,
-    "env.max_episode_steps": 24,
-}
-
-
 def test_relearn_extends_the_arms_finished_remaster_runs_and_runs_the_other_variants(tmp_path):
     from sb3_remaster.experiments.protocol import make_protocol
     from sb3_remaster.experiments.reliability import relearn
@@ -210,7 +199,7 @@ def test_relearn_extends_the_arms_finished_remaster_runs_and_runs_the_other_vari
     phase1 = make_protocol([3], sequences=["RGB"], decay_episodes=[30])
     protocol = make_protocol([3, 2], sequences=["RGB", "GBR"], decay_episodes=[30, 10])
     # the 153 rows held back would be more than these runs store
-    tiny = {**TINY_RUN, "replay_buffer_kwargs": {"pad_episodes": True, "unsampled_newest": 8}}
+    tiny = {**TINY, "replay_buffer_kwargs": {"pad_episodes": True, "unsampled_newest": 8}}
     overrides = {**arm.overrides, **tiny}
     root = tmp_path / "reliability"
     finished = run_experiment("remaster", 0, root / arm.name, protocol=phase1, overrides=overrides)

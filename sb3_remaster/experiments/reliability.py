@@ -600,9 +600,9 @@ def relearn(
     results = []
     for seed in seeds:
         for variant in variants:
-            run_dir = root / arm.name / variant / f"seed_{seed}"
-            started = RunDir(run_dir).episodes_path.exists()
-            if variant == "remaster" and started and len(phase1_success(run_dir)) < protocol.phases[0].episodes:
+            run_dir = RunDir.of(root / arm.name, variant, seed)
+            started = run_dir.episodes_path.exists()
+            if variant == "remaster" and started and len(phase1_success(run_dir.root)) < protocol.phases[0].episodes:
                 log(f"{arm.name} remaster seed {seed}: phase 1 unfinished or stopped; decide it with `run` first")
                 continue
             result = run_experiment(
