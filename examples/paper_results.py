@@ -41,6 +41,14 @@ from sb3_remaster.experiments.plotting import plot_training_diagnostics
 REPO = Path(__file__).resolve().parents[1]
 
 
+def shown(path: Path) -> str:
+    """``path`` as the page names it: relative to the repository where it is inside it."""
+    try:
+        return path.resolve().relative_to(REPO).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--results", default=str(REPO / "results" / "protocol"), help="runs directory")
@@ -52,6 +60,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--clamp-episodes", type=int, default=100, help="start scenes per clamp condition")
     parser.add_argument("--seed", type=int, default=0, help="seed of the recorded scenes and noise")
     parser.add_argument("--skip-analyses", action="store_true", help="no consistency or clamping (fast)")
+    parser.add_argument(
+        "--reliability", default=str(REPO / "results" / "reliability"),
+        help="the reliability study's runs, whose section ends the page (its baseline arm is "
+             "--reliability-baseline, not --results)",
+    )
+    parser.add_argument("--reliability-baseline", default=str(REPO / "results" / "protocol"),
+                        help="the runs of the study's baseline arm (the paper's settings)")
+    parser.add_argument("--skip-reliability", action="store_true",
+                        help="no reliability section (e.g. for a page of another folder's runs)")
     parser.add_argument(
         "--allow-overrides", action="store_true",
         help="also report runs with --set overrides or another protocol (by default they are left out)",
@@ -75,7 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     plots = plot_results(results, variants=sorted({r.variant for r in runs}), output=out / "success_rate",
                          complete_only=True)
     speed, times = report.learning_speed_rows(runs), report.run_time_rows(runs)
-    page = report.PaperResults(runs, out, doc, plots, speed, times)
+    page = report.PaperResults(runs, out, doc, plots, speed, times, results=shown(results))
     report.write_csv(out / "learning_speed.csv", page.speed)
     report.write_csv(out / "runs.csv", page.times)
     training_scalars = report.training_scalars_of(runs)
@@ -102,17 +119,19 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     text = report.build_page(page, report.git_commit(REPO))
     # The reliability study (issue 16), with the diagnostics of the rerun of seed 4's collapse
-    rerun = REPO / "results" / "reliability" / "diagnostics_rerun" / "remaster" / "seed_4"
-    text += "\n" + "\n".join(
-        reliability.page_section(
-            REPO / "results" / "reliability",
-            results,
-            figure=out / "collapse_diagnostics.png",
-            figure_link=os.path.relpath(out / "collapse_diagnostics.png", doc.parent),
-            diagnosed={"ReMASTER seed 4 (a rerun with the diagnostics, identical to the original run)": rerun}
-            if rerun.exists() else None,
+    if not args.skip_reliability:
+        study = Path(args.reliability)
+        rerun = study / "diagnostics_rerun" / "remaster" / "seed_4"
+        text += "\n" + "\n".join(
+            reliability.page_section(
+                study,
+                Path(args.reliability_baseline),
+                figure=out / "collapse_diagnostics.png",
+                figure_link=os.path.relpath(out / "collapse_diagnostics.png", doc.parent),
+                diagnosed={"ReMASTER seed 4 (a rerun with the diagnostics, identical to the original run)": rerun}
+                if rerun.exists() else None,
+            )
         )
-    )
     discussion = Path(args.discussion)
     if discussion.exists():
         text += "\n" + discussion.read_text()

@@ -41,6 +41,8 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
             for tag in DIAGNOSTIC_TAGS.values():
                 writer.add_scalar(tag, float(timesteps), int(timesteps))
     writer.close()
+    summary = REPO / "results" / "reliability" / "summary.csv"
+    committed = summary.read_bytes() if summary.exists() else None
     doc = tmp_path / "results.md"
     discussion = tmp_path / "discussion.md"
     discussion.write_text("## Discussion\n\nHand-written.\n")
@@ -53,6 +55,15 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     )
     assert code == 0
     page = doc.read_text()
+    # The header names the runs' folder and how they depart from the paper's settings, and whose runs
+    assert f"from the runs in `{tmp_path / 'runs'}`" in page
+    assert "at the paper's settings (the `ReMASTER` defaults, `docs/experiments.md`) except `overrides {" in page
+    assert "ReMASTER seeds 0, 1)" in page and "(LSTM seed 0)" in page  # its own level sizes: another change
+    # The study's section takes its baseline from its own folders, not from --results, and leaves the
+    # committed summary as it is
+    if committed is not None:
+        assert "| baseline | 0 |" in page
+        assert summary.read_bytes() == committed
     for heading in ("## The paper's claims against ours", "## Success rate", "Table 1", "## Discussion"):
         assert heading in page
     assert "| ReMASTER | 2 | 2 | 2 | 0, 1 |" in page  # two seeds finished every phase
@@ -89,7 +100,27 @@ def test_the_committed_results_regenerate(tmp_path, paper_results):
     results = REPO / "results" / "protocol"
     if not any(results.rglob("episodes.csv")):
         pytest.skip("no runs committed")
+    summary = REPO / "results" / "reliability" / "summary.csv"
+    committed = summary.read_bytes() if summary.exists() else None
     doc = tmp_path / "results.md"
     assert paper_results.main(["--results", str(results), "--out", str(tmp_path / "out"), "--doc", str(doc),
                                "--skip-analyses"]) == 0
-    assert "| ReMASTER |" in doc.read_text()
+    page = doc.read_text()
+    assert "| ReMASTER |" in page
+    assert "from the runs in `results/protocol`" in page and "at the paper's settings (the `ReMASTER` defaults" in page
+    assert "except `" not in page
+    if committed is not None:  # the study's section rewrites its summary from its own folders, unchanged
+        assert "## Why agents collapse" in page
+        assert summary.read_bytes() == committed
+
+
+def test_a_page_without_the_reliability_study(tmp_path, paper_results):
+    """--skip-reliability: a page of one folder's runs only (e.g. a reliability arm's relearning runs)."""
+    assert run_experiment("remaster", 0, tmp_path / "runs", protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
+    doc = tmp_path / "results.md"
+    assert paper_results.main(["--results", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--doc", str(doc),
+                               "--skip-analyses", "--allow-overrides", "--skip-reliability",
+                               "--discussion", str(tmp_path / "none.md")]) == 0
+    page = doc.read_text()
+    assert "(every run)" in page  # the one change, which every run has
+    assert "## Why agents collapse" not in page
