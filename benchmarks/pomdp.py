@@ -26,10 +26,21 @@ appends one row to ``--out`` (default ``benchmarks/results/pomdp.csv``)::
 
     env, algo, seed, timesteps, mean_return, std_return, wall_minutes
 
-``wall_minutes``: training wall-clock time since the run started, evaluations excluded. Resumable:
-a finished (env, algo, seed), one with a row at its budget, is skipped; the rows of an unfinished
-one (a killed run) are dropped and it runs again. The zoo's logs (monitor files, config, final
-model and ``VecNormalize`` statistics) go to ``--log-folder`` (default ``<out dir>/pomdp_logs``).
+``wall_minutes``: training wall-clock time since the run started, evaluations excluded (summed
+over the sessions of a resumed run). The zoo's logs (monitor files, config, final model and
+``VecNormalize`` statistics) go to ``--log-folder`` (default ``<out dir>/pomdp_logs``), in
+``<algo>/seed_<s>/``.
+
+Resumable: a finished (env, algo, seed), one with a row at its budget, is skipped. After every
+evaluation an unfinished run writes a checkpoint (``<algo>/seed_<s>/checkpoint_<env>/``: the model
+with its optimiser state, the replay buffer of an off-policy algorithm, the ``VecNormalize``
+statistics and the evaluation schedule; local, ~100-400 MB with a replay buffer), so a killed run
+(``kill -TERM``) goes on from its last evaluation: its rows up to there are kept, later ones dropped.
+A resume is not the uninterrupted run: the episodes in progress are cut (the envs are reset; the
+Box2D and Monitor-wrapped envs cannot be copied), the generators are seeded anew (seed * 1000 +
+the resume's number) and the zoo's logs go on in its next ``<env>_<n>`` folder;
+``checkpoint_<env>/state.json`` counts the resumes and the checkpoint is removed when the run
+finishes. Without a checkpoint an unfinished run's rows are dropped and it starts again.
 
     python benchmarks/pomdp.py --seeds 0 1 2 3 4                 # everything, 5 seeds
     python benchmarks/pomdp.py --seeds 0 --envs PendulumNoVel-v1 --algos remaster recurrentppo
@@ -45,8 +56,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -104,14 +117,69 @@ def finished_runs(rows: list[dict[str, str]], budgets: dict[str, int]) -> set[tu
     }
 
 
-def drop_unfinished(path: Path, rows: list[dict[str, str]], finished: set, planned: set) -> None:
-    """Rewrite ``path`` without the rows of planned runs that did not finish (they run again)."""
-    keep = [row for row in rows if run_key(row) in finished or run_key(row) not in planned]
+def keep_rows(path: Path, rows: list[dict[str, str]], keep_until: dict[tuple[str, str, int], int]) -> None:
+    """Rewrite ``path`` without the rows of ``keep_until``'s runs past their step (-1: every row of
+    the run goes, it starts again; a resumed run keeps its rows up to its checkpoint)."""
+    keep = [row for row in rows if int(row["timesteps"]) <= keep_until.get(run_key(row), int(row["timesteps"]))]
     if len(keep) != len(rows):
         with path.open("w", newline="") as file:
             writer = csv.DictWriter(file, fieldnames=COLUMNS)
             writer.writeheader()
             writer.writerows(keep)
+
+
+# ----- checkpoints --------------------------------------------------------------------------------
+CHECKPOINT_STATE = "state.json"
+
+
+def checkpoint_dir(log_folder: str | Path, env_id: str, label: str, seed: int) -> Path:
+    return Path(log_folder) / label / f"seed_{seed}" / f"checkpoint_{env_id}"
+
+
+def read_checkpoint(folder: Path) -> dict[str, Any] | None:
+    """The checkpoint's state (None: no complete checkpoint there)."""
+    try:
+        return json.loads((folder / CHECKPOINT_STATE).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_checkpoint(folder: Path, model: Any, state: dict[str, Any]) -> None:
+    """Model (with its optimiser state), replay buffer, ``VecNormalize`` statistics and ``state``,
+    written beside ``folder`` and then moved into its place, so that a kill leaves the old one or
+    the new one whole."""
+    partial = folder.with_name(folder.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    model.save(partial / "model.zip")
+    if hasattr(model, "save_replay_buffer"):
+        model.save_replay_buffer(partial / "replay_buffer.pkl")
+    normalize = model.get_vec_normalize_env()
+    if normalize is not None:
+        normalize.save(str(partial / "vecnormalize.pkl"))
+    (partial / CHECKPOINT_STATE).write_text(json.dumps(state, indent=1))
+    old = folder.with_name(folder.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if folder.exists():
+        folder.rename(old)
+    partial.rename(folder)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def resume_model(model: Any, folder: Path, seed: int) -> Any:
+    """The checkpointed model in place of the zoo's new ``model``, on the zoo's envs (with the
+    checkpoint's ``VecNormalize`` statistics), seeded with ``seed``; its next ``learn`` resets the
+    envs (the episodes in progress at the checkpoint are cut)."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = model.get_env()
+    if isinstance(env, VecNormalize):
+        env = VecNormalize.load(str(folder / "vecnormalize.pkl"), env.venv)
+    resumed = type(model).load(folder / "model.zip", env=env, device=model.device, seed=seed)
+    if (folder / "replay_buffer.pkl").is_file():
+        resumed.load_replay_buffer(folder / "replay_buffer.pkl")
+    resumed._last_obs = None  # the next learn resets the envs: the saved observation is of the old ones
+    return resumed
 
 
 def zoo_hyperparams(algo: Algo, env_id: str) -> tuple[dict[str, Any] | None, str | None]:
@@ -142,8 +210,11 @@ def zoo_hyperparams(algo: Algo, env_id: str) -> tuple[dict[str, Any] | None, str
     return hyperparams or None, conf
 
 
-def run_one(env_id: str, label: str, seed: int, budget: int, options: argparse.Namespace) -> None:
-    """Train one (env, algo, seed) through rl-zoo3's ExperimentManager, appending its evaluations."""
+def run_one(
+    env_id: str, label: str, seed: int, budget: int, options: argparse.Namespace, resume: dict[str, Any] | None = None
+) -> None:
+    """Train one (env, algo, seed) through rl-zoo3's ExperimentManager, appending its evaluations;
+    from its checkpoint where ``resume`` (the checkpoint's state) is given."""
     import torch as th
     from rl_zoo3.exp_manager import ExperimentManager
     from stable_baselines3.common.callbacks import BaseCallback
@@ -176,6 +247,11 @@ def run_one(env_id: str, label: str, seed: int, budget: int, options: argparse.N
         config=conf,
     )
     model, _ = manager.setup_experiment()
+    checkpoint = checkpoint_dir(options.log_folder, env_id, label, seed)
+    resumes = 0 if resume is None else resume["resumes"] + 1
+    if resume is not None:
+        model = resume_model(model, checkpoint, seed * 1000 + resumes)
+        print(f"  resumed at {model.num_timesteps} steps from {checkpoint} (resume {resumes})", flush=True)
     eval_env = manager.create_envs(options.n_eval_envs, eval_env=True)
     interval = max(budget // options.n_evals, 1)
     out = Path(options.out)
@@ -183,10 +259,15 @@ def run_one(env_id: str, label: str, seed: int, budget: int, options: argparse.N
     class Evaluations(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
-            self.next_eval = 0
-            self.last_eval = -1
+            state = resume or {}
+            self.next_eval = state.get("next_eval", 0)
+            self.last_eval = state.get("last_eval", -1)
+            self.train_seconds_before = state.get("train_seconds", 0.0)  # of the earlier sessions
             self.eval_seconds = 0.0
             self.start = time.perf_counter()
+
+        def train_seconds(self) -> float:
+            return self.train_seconds_before + time.perf_counter() - self.start - self.eval_seconds
 
         def evaluate(self) -> None:
             began = time.perf_counter()
@@ -199,7 +280,7 @@ def run_one(env_id: str, label: str, seed: int, budget: int, options: argparse.N
                 return_episode_rewards=True,
             )
             self.eval_seconds += time.perf_counter() - began
-            wall = (time.perf_counter() - self.start - self.eval_seconds) / 60.0
+            wall = self.train_seconds() / 60.0
             row = dict(
                 env=env_id,
                 algo=label,
@@ -220,10 +301,18 @@ def run_one(env_id: str, label: str, seed: int, budget: int, options: argparse.N
             self.last_eval = self.num_timesteps
             while self.next_eval <= self.num_timesteps:
                 self.next_eval += interval
+            if self.last_eval < budget:  # a resume goes on from here
+                began = time.perf_counter()
+                write_checkpoint(checkpoint, self.model, dict(
+                    timesteps=self.num_timesteps, next_eval=self.next_eval, last_eval=self.last_eval,
+                    train_seconds=self.train_seconds(), resumes=resumes,
+                ))  # fmt: skip
+                self.eval_seconds += time.perf_counter() - began
 
         def _on_training_start(self) -> None:
             self.start = time.perf_counter()
-            self.evaluate()  # before any training: the curve's first point
+            if resume is None:
+                self.evaluate()  # before any training: the curve's first point
 
         def _on_step(self) -> bool:
             # Up to the budget (an on-policy rollout may run past it)
@@ -235,10 +324,14 @@ def run_one(env_id: str, label: str, seed: int, budget: int, options: argparse.N
             if self.last_eval < budget <= self.num_timesteps:
                 self.evaluate()
 
-    manager.callbacks.insert(0, Evaluations())
-    manager.learn(model)
+    # manager.learn's model.learn, going on from a checkpoint's step (the schedules' progress too:
+    # it is num_timesteps / budget)
+    model.learn(budget - model.num_timesteps, callback=[Evaluations(), *manager.callbacks], log_interval=None,
+                reset_num_timesteps=resume is None)  # fmt: skip
+    model.env.close()
     manager.save_trained_model(model)
     eval_env.close()
+    shutil.rmtree(checkpoint, ignore_errors=True)
 
 
 def run(options: argparse.Namespace) -> None:
@@ -255,13 +348,25 @@ def run(options: argparse.Namespace) -> None:
     ]
     rows = read_rows(out)
     finished = finished_runs(rows, budgets)
-    drop_unfinished(out, rows, finished, set(planned))
-    for env_id, label, seed in planned:
-        if (env_id, label, seed) in finished:
+    resumes: dict[tuple[str, str, int], dict[str, Any]] = {}
+    for key in planned:
+        if key in finished:
+            continue
+        state = read_checkpoint(checkpoint_dir(options.log_folder, *key))
+        # A checkpoint resumes only where the CSV has its evaluation (the same run's rows)
+        if state is not None and any(
+            run_key(row) == key and int(row["timesteps"]) == state["timesteps"] for row in rows
+        ):
+            resumes[key] = state
+    keep_rows(out, rows, {key: resumes[key]["timesteps"] if key in resumes else -1
+                          for key in planned if key not in finished})  # fmt: skip
+    for key in planned:
+        env_id, label, seed = key
+        if key in finished:
             print(f"{env_id} {label} seed {seed}: done, skipped")
             continue
         print(f"{env_id} {label} seed {seed}: {budgets[env_id]} steps", flush=True)
-        run_one(env_id, label, seed, budgets[env_id], options)
+        run_one(env_id, label, seed, budgets[env_id], options, resume=resumes.get(key))
 
 
 # ----- plot ---------------------------------------------------------------------------------------

@@ -1,0 +1,117 @@
+"""benchmarks/pomdp.py (issue 15): its CSV, and a killed run going on from its last evaluation."""
+
+import csv
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("rl_zoo3")
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = "PendulumNoVel-v1"
+BUDGET = 800  # 4 evaluations of 200 steps, i.e. one per Pendulum episode
+TINY_ALGOS = {  # fast versions of the benchmarked algorithms, through the same zoo entries
+    "remaster": {"learning_starts": 100, "buffer_size": 2000, "batch_size": 2, "sequence_length": 8,
+                 "policy_kwargs": "dict(level_sizes=(8, 4))"},
+    "recurrentppo": {"n_envs": 1, "n_steps": 64, "batch_size": 32, "n_epochs": 1,
+                     "policy_kwargs": "dict(lstm_hidden_size=8, enable_critic_lstm=False)"},
+}  # fmt: skip
+
+
+class Killed(Exception):
+    """Stands for a kill of the process."""
+
+
+@pytest.fixture
+def pomdp(monkeypatch):
+    spec = importlib.util.spec_from_file_location("pomdp_benchmark", REPO / "benchmarks" / "pomdp.py")
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    monkeypatch.setitem(module.BUDGETS, ENV, BUDGET)
+    for label, params in TINY_ALGOS.items():
+        algo = module.ALGOS[label]
+        monkeypatch.setitem(module.ALGOS, label, module.Algo(algo.zoo_algo, params, algo.conf_file))
+    return module
+
+
+def benchmark(pomdp, tmp_path, label):
+    pomdp.main(["--envs", ENV, "--algos", label, "--seeds", "3", "--n-evals", "4", "--eval-episodes", "1",
+                "--n-eval-envs", "1", "--out", str(tmp_path / "pomdp.csv"),
+                "--log-folder", str(tmp_path / "logs")])  # fmt: skip
+
+
+def rows_of(tmp_path):
+    with open(tmp_path / "pomdp.csv", newline="") as file:
+        return list(csv.DictReader(file))
+
+
+@pytest.mark.parametrize("label", ["remaster", "recurrentppo"])
+def test_a_killed_run_goes_on_from_its_last_evaluation(pomdp, tmp_path, monkeypatch, label):
+    # The kill comes after the evaluation at 400 steps is in the CSV and before its checkpoint is written:
+    # the checkpoint is the one of 200 steps
+    write_checkpoint, calls = pomdp.write_checkpoint, []
+
+    def killed_at_the_third(folder, model, state):
+        calls.append(state["timesteps"])
+        if len(calls) == 3:
+            raise Killed
+        write_checkpoint(folder, model, state)
+
+    monkeypatch.setattr(pomdp, "write_checkpoint", killed_at_the_third)
+    with pytest.raises(Killed):
+        benchmark(pomdp, tmp_path, label)
+    checkpoint = pomdp.checkpoint_dir(tmp_path / "logs", ENV, label, 3)
+    state = pomdp.read_checkpoint(checkpoint)
+    assert [int(row["timesteps"]) for row in rows_of(tmp_path)][-1] > state["timesteps"] >= 200
+    assert state["resumes"] == 0 and (checkpoint / "model.zip").is_file()
+    assert (checkpoint / "replay_buffer.pkl").is_file() == (label == "remaster")
+    assert (checkpoint / "vecnormalize.pkl").is_file()  # the zoo entry normalises
+
+    monkeypatch.setattr(pomdp, "write_checkpoint", write_checkpoint)
+    resume_model, resumed = pomdp.resume_model, []
+
+    def recorded(model, folder, seed):  # what the resumed run starts from
+        model = resume_model(model, folder, seed)
+        buffer = model.replay_buffer.size() if label == "remaster" else None
+        resumed.append((model.seed, model.num_timesteps, buffer, model.get_vec_normalize_env().obs_rms.count))
+        return model
+
+    monkeypatch.setattr(pomdp, "resume_model", recorded)
+    benchmark(pomdp, tmp_path, label)
+    # The checkpoint's step counter, replay buffer and normalisation statistics, with a new seed
+    ((seed, timesteps, buffer, normalized),) = resumed
+    assert seed == 3 * 1000 + 1 and timesteps == state["timesteps"]
+    if label == "remaster":  # the transitions before it (SB3 stores a step's after its callbacks)
+        assert timesteps - 1 <= buffer <= timesteps
+    assert normalized == pytest.approx(timesteps, abs=2)  # not a new VecNormalize's 1e-4
+    rows = rows_of(tmp_path)
+    steps = [int(row["timesteps"]) for row in rows]
+    # One row per evaluation: the rows after the checkpoint were dropped and evaluated again
+    assert steps[0] == 0 and steps[-1] >= BUDGET and steps == sorted(set(steps)) and len(steps) == 5
+    assert {(row["env"], row["algo"], row["seed"]) for row in rows} == {(ENV, label, "3")}
+    walls = [float(row["wall_minutes"]) for row in rows]
+    assert walls == sorted(walls)  # the earlier session's training time counts on
+    assert not checkpoint.exists()  # removed when the run finished
+    zoo_logs = sorted(path.name for path in (tmp_path / "logs" / label / "seed_3").glob("*/*"))
+    assert zoo_logs == [f"{ENV}_1", f"{ENV}_2"]  # the resume's zoo logs in the next folder
+
+    benchmark(pomdp, tmp_path, label)  # finished: skipped
+    assert rows_of(tmp_path) == rows
+
+
+def test_a_killed_run_without_a_checkpoint_starts_again(pomdp, tmp_path, monkeypatch):
+    def killed(folder, model, state):
+        raise Killed
+
+    write_checkpoint = pomdp.write_checkpoint
+    monkeypatch.setattr(pomdp, "write_checkpoint", killed)
+    with pytest.raises(Killed):
+        benchmark(pomdp, tmp_path, "remaster")
+    assert [row["timesteps"] for row in rows_of(tmp_path)] == ["0"]  # evaluated, never checkpointed
+    monkeypatch.setattr(pomdp, "write_checkpoint", write_checkpoint)
+    monkeypatch.setitem(pomdp.BUDGETS, ENV, 400)
+    benchmark(pomdp, tmp_path, "remaster")
+    assert [int(row["timesteps"]) for row in rows_of(tmp_path)] == [0, 100, 200, 300, 400]
