@@ -42,6 +42,10 @@ the resume's number) and the zoo's logs go on in its next ``<env>_<n>`` folder;
 ``checkpoint_<env>/state.json`` counts the resumes and the checkpoint is removed when the run
 finishes. Without a checkpoint an unfinished run's rows are dropped and it starts again.
 
+Several processes may work on the same ``--out`` and ``--log-folder`` at once (2 cores: two or three
+processes): each run is locked while it runs (``<algo>/seed_<s>/.<env>.lock``), a process skips a
+run another one holds, and the CSV is locked for every write.
+
     python benchmarks/pomdp.py --seeds 0 1 2 3 4                 # everything, 5 seeds
     python benchmarks/pomdp.py --seeds 0 --envs PendulumNoVel-v1 --algos remaster recurrentppo
     python benchmarks/pomdp.py --timesteps-scale 0.01 --seeds 0 --out /tmp/pomdp.csv   # a smoke test
@@ -55,13 +59,16 @@ an update every 2 steps): about 15 min per ReMASTER seed on Pendulum, 45 min on 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import fcntl
 import json
 import math
 import os
 import shutil
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -119,13 +126,44 @@ def finished_runs(rows: list[dict[str, str]], budgets: dict[str, int]) -> set[tu
 
 def keep_rows(path: Path, rows: list[dict[str, str]], keep_until: dict[tuple[str, str, int], int]) -> None:
     """Rewrite ``path`` without the rows of ``keep_until``'s runs past their step (-1: every row of
-    the run goes, it starts again; a resumed run keeps its rows up to its checkpoint)."""
+    the run goes, it starts again; a resumed run keeps its rows up to its checkpoint). Under
+    :func:`csv_lock`."""
     keep = [row for row in rows if int(row["timesteps"]) <= keep_until.get(run_key(row), int(row["timesteps"]))]
     if len(keep) != len(rows):
-        with path.open("w", newline="") as file:
+        partial = path.with_name(path.name + ".partial")
+        with partial.open("w", newline="") as file:
             writer = csv.DictWriter(file, fieldnames=COLUMNS)
             writer.writeheader()
             writer.writerows(keep)
+        os.replace(partial, path)
+
+
+@contextlib.contextmanager
+def csv_lock(path: Path) -> Iterator[None]:
+    """Exclusive use of the CSV (several processes may append to the same one)."""
+    with open(path.with_name(path.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def run_lock(log_folder: str | Path, env_id: str, label: str, seed: int) -> Iterator[bool]:
+    """Whether this process has the run (False: another one is running it); held until the end."""
+    folder = Path(log_folder) / label / f"seed_{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / f".{env_id}.lock", "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 # ----- checkpoints --------------------------------------------------------------------------------
@@ -290,12 +328,13 @@ def run_one(
                 std_return=f"{np.std(returns):.4f}",
                 wall_minutes=f"{wall:.3f}",
             )
-            new = not out.is_file()
-            with out.open("a", newline="") as file:
-                writer = csv.DictWriter(file, fieldnames=COLUMNS)
-                if new:
-                    writer.writeheader()
-                writer.writerow(row)
+            with csv_lock(out):
+                new = not out.is_file()
+                with out.open("a", newline="") as file:
+                    writer = csv.DictWriter(file, fieldnames=COLUMNS)
+                    if new:
+                        writer.writeheader()
+                    writer.writerow(row)
             print(f"  {env_id} {label} seed {seed}: {self.num_timesteps:>8} steps  return {row['mean_return']:>10}"
                   f" +- {row['std_return']:<9}  {row['wall_minutes']} min", flush=True)  # fmt: skip
             self.last_eval = self.num_timesteps
@@ -346,27 +385,26 @@ def run(options: argparse.Namespace) -> None:
     planned = [
         (env, label, seed) for env in options.envs for label in options.algos for seed in options.seeds
     ]
-    rows = read_rows(out)
-    finished = finished_runs(rows, budgets)
-    resumes: dict[tuple[str, str, int], dict[str, Any]] = {}
-    for key in planned:
-        if key in finished:
-            continue
-        state = read_checkpoint(checkpoint_dir(options.log_folder, *key))
-        # A checkpoint resumes only where the CSV has its evaluation (the same run's rows)
-        if state is not None and any(
-            run_key(row) == key and int(row["timesteps"]) == state["timesteps"] for row in rows
-        ):
-            resumes[key] = state
-    keep_rows(out, rows, {key: resumes[key]["timesteps"] if key in resumes else -1
-                          for key in planned if key not in finished})  # fmt: skip
     for key in planned:
         env_id, label, seed = key
-        if key in finished:
-            print(f"{env_id} {label} seed {seed}: done, skipped")
-            continue
-        print(f"{env_id} {label} seed {seed}: {budgets[env_id]} steps", flush=True)
-        run_one(env_id, label, seed, budgets[env_id], options, resume=resumes.get(key))
+        with run_lock(options.log_folder, *key) as acquired:
+            if not acquired:  # two processes may share a sweep: each run goes to the first one there
+                print(f"{env_id} {label} seed {seed}: running in another process, skipped", flush=True)
+                continue
+            with csv_lock(out):
+                rows = read_rows(out)
+                if key in finished_runs(rows, budgets):
+                    print(f"{env_id} {label} seed {seed}: done, skipped")
+                    continue
+                state = read_checkpoint(checkpoint_dir(options.log_folder, *key))
+                # A checkpoint resumes only where the CSV has its evaluation (the same run's rows)
+                if state is not None and not any(
+                    run_key(row) == key and int(row["timesteps"]) == state["timesteps"] for row in rows
+                ):
+                    state = None
+                keep_rows(out, rows, {key: -1 if state is None else state["timesteps"]})
+            print(f"{env_id} {label} seed {seed}: {budgets[env_id]} steps", flush=True)
+            run_one(env_id, label, seed, budgets[env_id], options, resume=state)
 
 
 # ----- plot ---------------------------------------------------------------------------------------

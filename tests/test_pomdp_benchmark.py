@@ -115,3 +115,13 @@ def test_a_killed_run_without_a_checkpoint_starts_again(pomdp, tmp_path, monkeyp
     monkeypatch.setitem(pomdp.BUDGETS, ENV, 400)
     benchmark(pomdp, tmp_path, "remaster")
     assert [int(row["timesteps"]) for row in rows_of(tmp_path)] == [0, 100, 200, 300, 400]
+
+
+def test_a_run_held_by_another_process_is_skipped(pomdp, tmp_path, capsys):
+    with pomdp.run_lock(tmp_path / "logs", ENV, "remaster", 3) as acquired:
+        assert acquired
+        benchmark(pomdp, tmp_path, "remaster")  # the same run: skipped, its rows untouched
+        with pomdp.run_lock(tmp_path / "logs", ENV, "remaster", 3) as again:
+            assert not again
+    assert "running in another process, skipped" in capsys.readouterr().out
+    assert not (tmp_path / "pomdp.csv").exists()
