@@ -59,12 +59,16 @@ MountainCarContinuousNoVel-v0:
   action_noise_decay: !!float 1.3e-5
   neuronal_noise_decay: !!float 1.3e-5
 
-# Box2D (pip install "gymnasium[box2d]"), up to 1000 steps per episode, velocities masked
+# Box2D (pip install "gymnasium[box2d]"), up to 1000 steps per episode, velocities masked. Not
+# tuned. K = 0.02 gives the low level gamma 0.99 (tau 2), the gamma of the zoo's tuned SAC
+# entry for LunarLanderContinuous-v3 (TD3: 0.98), and the high level 0.9975 (tau 8); the paper's K = 0.16
+# (gamma 0.92) would look ~12 steps ahead of a landing that takes a few hundred.
 LunarLanderContinuousNoVel-v3:
   normalize: true
   n_timesteps: !!float 1e6
   policy: 'MtsrnnPolicy'
   buffer_size: 500000
+  discount_k: 0.02
   noise_schedule_unit: step
   action_noise_decay: !!float 4e-6
   neuronal_noise_decay: !!float 4e-6
