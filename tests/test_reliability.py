@@ -231,6 +231,24 @@ def test_relearn_extends_the_arms_finished_remaster_runs_and_runs_the_other_vari
     }
 
 
+def test_relearn_skips_a_run_that_another_process_holds(tmp_path):
+    """Two processes may share the seeds: a run held by one is skipped by the other, which goes on."""
+    from sb3_remaster.experiments.protocol import make_protocol
+    from sb3_remaster.experiments.reliability import relearn
+    from sb3_remaster.experiments.run_dir import RunDir
+
+    root = tmp_path / "reliability"
+    protocol = make_protocol([2], sequences=["RGB"], decay_episodes=[10])
+    tiny = {**TINY, "replay_buffer_kwargs": {"pad_episodes": True, "unsampled_newest": 8}}
+    lines = []
+    held = RunDir(root / "original_replay" / "lstm" / "seed_0")
+    held.root.mkdir(parents=True)
+    with held.lock():
+        results = relearn("original_replay", [0, 1], ["lstm"], root, tmp_path / "none", protocol, tiny, lines.append)
+    assert "original_replay lstm seed 0: running in another process, skipped" in lines
+    assert [(r.run_dir.name, r.status) for r in results] == [("seed_1", "finished")]
+
+
 def test_relearn_refuses_a_stopped_arm_and_unknown_variants(tmp_path):
     from sb3_remaster.experiments.reliability import relearn
 

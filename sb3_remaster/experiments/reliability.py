@@ -40,7 +40,7 @@ from sb3_remaster.experiments.reporting import (
     moving_average,
     write_csv,
 )
-from sb3_remaster.experiments.run_dir import RunDir, read_episode_log
+from sb3_remaster.experiments.run_dir import RunDir, RunLockedError, read_episode_log
 
 #: Where the study's runs go, and where the paper-settings seeds of the reproduction already are.
 RELIABILITY_ROOT = Path("results/reliability")
@@ -605,15 +605,19 @@ def relearn(
             if variant == "remaster" and started and len(phase1_success(run_dir.root)) < protocol.phases[0].episodes:
                 log(f"{arm.name} remaster seed {seed}: phase 1 unfinished or stopped; decide it with `run` first")
                 continue
-            result = run_experiment(
-                variant,
-                seed,
-                root / arm.name,
-                protocol=protocol,
-                overrides={**arm.overrides, **(overrides or {})},
-                torch_threads=1,
-                handle_signals=True,
-            )
+            try:
+                result = run_experiment(
+                    variant,
+                    seed,
+                    root / arm.name,
+                    protocol=protocol,
+                    overrides={**arm.overrides, **(overrides or {})},
+                    torch_threads=1,
+                    handle_signals=True,
+                )
+            except RunLockedError:  # two processes may share the seeds: each run goes to the first one
+                log(f"{arm.name} {variant} seed {seed}: running in another process, skipped")
+                continue
             results.append(result)
             done = f"{result.status}, {result.episodes} episodes, {result.seconds:.0f} s"
             log(f"{arm.name} {variant} seed {seed}: {done}")
@@ -637,16 +641,20 @@ def _run(args: argparse.Namespace) -> None:
         if arm.name != "baseline" and seed_row is not None and int(seed_row["collapses"]) > 0:
             print(f"{arm.name} seed {seed}: decided, collapsed at episode {seed_row['first_collapse_episode']}")
             continue
-        result = run_experiment(
-            "remaster",
-            seed,
-            Path(args.root) / arm.name,
-            protocol=PHASE1,
-            overrides=dict(arm.overrides),
-            torch_threads=1,
-            handle_signals=True,
-            stop_when=None if arm.name == "baseline" else stop_at_collapse,
-        )
+        try:
+            result = run_experiment(
+                "remaster",
+                seed,
+                Path(args.root) / arm.name,
+                protocol=PHASE1,
+                overrides=dict(arm.overrides),
+                torch_threads=1,
+                handle_signals=True,
+                stop_when=None if arm.name == "baseline" else stop_at_collapse,
+            )
+        except RunLockedError:  # two processes may share the seeds: each run goes to the first one
+            print(f"{arm.name} seed {seed}: running in another process, skipped")
+            continue
         print(f"{arm.name} seed {seed}: {result.status}, {result.episodes} episodes, {result.seconds:.0f} s")
         if result.status == "interrupted":
             break

@@ -173,6 +173,10 @@ def extends_protocol(stored: Mapping[str, Any], config: Mapping[str, Any]) -> bo
 
 
 # ----- the run directory -----------------------------------------------------------------------------
+class RunLockedError(RuntimeError):
+    """Another process holds the run directory's lock (it is running that run)."""
+
+
 @dataclass(frozen=True)
 class RunDir:
     """
@@ -365,7 +369,7 @@ class RunDir:
             try:
                 fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                raise RuntimeError(f"another process is running {self.root}") from None
+                raise RunLockedError(f"another process is running {self.root}") from None
             try:
                 yield
             finally:
