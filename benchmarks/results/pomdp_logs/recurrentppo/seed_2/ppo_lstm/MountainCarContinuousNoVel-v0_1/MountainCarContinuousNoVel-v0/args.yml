@@ -1,0 +1,11 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - ppo_lstm
+  - - benchmark
+    - recurrentppo
+  - - env
+    - MountainCarContinuousNoVel-v0
+  - - n_timesteps
+    - 300000
+  - - seed
+    - 2

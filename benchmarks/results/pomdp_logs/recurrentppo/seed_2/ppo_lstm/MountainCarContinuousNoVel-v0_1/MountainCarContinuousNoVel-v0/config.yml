@@ -1,0 +1,36 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - clip_range
+    - 0.1
+  - - ent_coef
+    - 0.00429
+  - - gae_lambda
+    - 0.9
+  - - gamma
+    - 0.9999
+  - - learning_rate
+    - 7.77e-05
+  - - max_grad_norm
+    - 5
+  - - n_envs
+    - 8
+  - - n_epochs
+    - 10
+  - - n_steps
+    - 1024
+  - - n_timesteps
+    - 300000.0
+  - - normalize
+    - true
+  - - policy
+    - MlpLstmPolicy
+  - - policy_kwargs
+    - dict(log_std_init=0.0, ortho_init=False, lstm_hidden_size=32, enable_critic_lstm=True,
+      net_arch=dict(pi=[64], vf=[64]))
+  - - sde_sample_freq
+    - 8
+  - - use_sde
+    - true
+  - - vf_coef
+    - 0.19
