@@ -50,6 +50,7 @@ run another one holds, and the CSV is locked for every write.
     python benchmarks/pomdp.py --seeds 0 --envs PendulumNoVel-v1 --algos remaster recurrentppo
     python benchmarks/pomdp.py --timesteps-scale 0.01 --seeds 0 --out /tmp/pomdp.csv   # a smoke test
     python benchmarks/pomdp.py --plot [--out CSV] [--png PATH]   # learning curves, mean +- S.E.M.
+    python benchmarks/pomdp.py --table [--out CSV]               # the README's tables of final returns
 
 Costs on one CPU thread (measured on a shared 2-core machine; ReMASTER ~100-150 env steps/s with
 an update every 2 steps): about 15 min per ReMASTER seed on Pendulum, 45 min on MountainCar and
@@ -455,6 +456,55 @@ def plot(csv_path: Path, png_path: Path) -> None:
     print(f"wrote {png_path}")
 
 
+# ----- table --------------------------------------------------------------------------------------
+#: The RL Zoo's published RecurrentPPO results (``benchmark.md``: ppo_lstm, mean +- std).
+ZOO_RECURRENTPPO = {"PendulumNoVel-v1": "-217.9 ± 140.1", "MountainCarContinuousNoVel-v0": "91.5 ± 1.8"}
+
+
+def final_rows(rows: list[dict[str, str]]) -> dict[tuple[str, str], dict[int, dict[str, float]]]:
+    """(env, algo) -> seed -> the finished run's last evaluation (``mean_return``, ``wall_minutes``)."""
+    finals: dict[tuple[str, str], dict[int, dict[str, float]]] = {}
+    for row in rows:
+        env_id, algo, seed = run_key(row)
+        if env_id in BUDGETS and int(row["timesteps"]) >= BUDGETS[env_id]:
+            finals.setdefault((env_id, algo), {})[seed] = {
+                "mean_return": float(row["mean_return"]), "wall_minutes": float(row["wall_minutes"])
+            }  # fmt: skip
+    return finals
+
+
+def table(csv_path: Path) -> str:
+    """The README's tables: per env, each algorithm's final return (mean +- S.E.M. over its finished
+    seeds, and every seed), its wall minutes per seed, Welch's t-test of ReMASTER and of its LSTM
+    core against RecurrentPPO, and the zoo's published RecurrentPPO number."""
+    from scipy import stats
+
+    finals = final_rows(read_rows(csv_path))
+    lines = []
+    for env_id in BUDGETS:
+        algos = [algo for algo in ALGOS if (env_id, algo) in finals]
+        if not algos:
+            continue
+        lines += [f"| {env_id}, {BUDGETS[env_id]:,} steps | mean ± S.E.M. | per seed | wall minutes per seed |"
+                  " Welch's p against RecurrentPPO |", "|---|---|---|---|---|"]  # fmt: skip
+        baseline = [run["mean_return"] for run in finals.get((env_id, "recurrentppo"), {}).values()]
+        for algo in algos:
+            seeds = sorted(finals[(env_id, algo)])
+            returns = [finals[(env_id, algo)][seed]["mean_return"] for seed in seeds]
+            sem = np.std(returns, ddof=1) / math.sqrt(len(returns)) if len(returns) > 1 else math.nan
+            mean = f"{np.mean(returns):.1f} ± {sem:.1f}" if len(returns) > 1 else f"{returns[0]:.1f}"
+            per_seed = ", ".join(f"{value:.1f} ({seed})" for seed, value in zip(seeds, returns))
+            walls = ", ".join(f"{finals[(env_id, algo)][seed]['wall_minutes']:.0f}" for seed in seeds)
+            welch = "-"
+            if algo != "recurrentppo" and len(returns) > 1 and len(baseline) > 1:
+                welch = f"{stats.ttest_ind(returns, baseline, equal_var=False).pvalue:.2f}"
+            lines.append(f"| {algo} | {mean} (n = {len(returns)}) | {per_seed} | {walls} | {welch} |")
+        if env_id in ZOO_RECURRENTPPO:
+            lines.append(f"| RecurrentPPO, the RL Zoo's `benchmark.md` | {ZOO_RECURRENTPPO[env_id]} (std) | | | |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
@@ -472,10 +522,14 @@ def main(argv: list[str] | None = None) -> None:
         "--log-folder", default=None, help="rl-zoo3's log folder (default: <out dir>/pomdp_logs)"
     )
     parser.add_argument("--plot", action="store_true", help="only draw the learning curves of --out")
+    parser.add_argument("--table", action="store_true", help="only print the final returns of --out (markdown)")
     parser.add_argument("--png", default=None, help="the figure (default: --out with .png)")
     options = parser.parse_args(argv)
     if options.plot:
         plot(Path(options.out), Path(options.png) if options.png else Path(options.out).with_suffix(".png"))
+        return
+    if options.table:
+        print(table(Path(options.out)))
         return
     if not (options.timesteps_scale > 0 and options.n_evals >= 1 and options.eval_episodes >= 1):
         parser.error("--timesteps-scale must be > 0, --n-evals and --eval-episodes >= 1")

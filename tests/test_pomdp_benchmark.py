@@ -125,3 +125,26 @@ def test_a_run_held_by_another_process_is_skipped(pomdp, tmp_path, capsys):
             assert not again
     assert "running in another process, skipped" in capsys.readouterr().out
     assert not (tmp_path / "pomdp.csv").exists()
+
+
+def test_the_table_of_final_returns(pomdp, tmp_path):
+    from scipy import stats
+
+    finals = {"remaster": [-170.0, -180.0, -175.0], "recurrentppo": [-300.0, -200.0]}
+    with open(tmp_path / "pomdp.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=pomdp.COLUMNS)
+        writer.writeheader()
+        for algo, returns in finals.items():
+            for seed, value in enumerate(returns):
+                for steps, ret in ((0, -1000.0), (BUDGET, value)):
+                    writer.writerow(dict(env=ENV, algo=algo, seed=seed, timesteps=steps, mean_return=ret,
+                                         std_return=1.0, wall_minutes=steps / 100))  # fmt: skip
+        writer.writerow(dict(env=ENV, algo="remaster-lstm", seed=0, timesteps=BUDGET // 2, mean_return=0.0,
+                             std_return=0.0, wall_minutes=1.0))  # unfinished: not in the table  # fmt: skip
+    lines = pomdp.table(tmp_path / "pomdp.csv").splitlines()
+    p = stats.ttest_ind(finals["remaster"], finals["recurrentppo"], equal_var=False).pvalue
+    assert lines[0].startswith(f"| {ENV}, 800 steps |")
+    assert f"| remaster | -175.0 ± 2.9 (n = 3) | -170.0 (0), -180.0 (1), -175.0 (2) | 8, 8, 8 | {p:.2f} |" in lines
+    assert "| recurrentppo | -250.0 ± 50.0 (n = 2) | -300.0 (0), -200.0 (1) | 8, 8 | - |" in lines
+    assert not any("remaster-lstm" in line for line in lines)
+    assert "| RecurrentPPO, the RL Zoo's `benchmark.md` | -217.9 ± 140.1 (std) | | | |" in lines
