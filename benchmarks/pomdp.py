@@ -410,15 +410,20 @@ def run(options: argparse.Namespace) -> None:
 
 # ----- plot ---------------------------------------------------------------------------------------
 def plot(csv_path: Path, png_path: Path) -> None:
-    """Learning curves from the CSV: mean +- S.E.M. over seeds per algorithm, one panel per env."""
+    """Learning curves from the CSV: mean +- S.E.M. over seeds per algorithm, one panel per env, of the
+    finished runs (a row at the budget)."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
     rows = read_rows(csv_path)
+    finished = finished_runs(rows, BUDGETS)
+    for key in sorted({run_key(row) for row in rows} - finished):
+        print(f"left out, unfinished: {' '.join(map(str, key))}")
+    rows = [row for row in rows if run_key(row) in finished]
     if not rows:
-        raise SystemExit(f"no rows in {csv_path}")
+        raise SystemExit(f"no finished runs in {csv_path}")
     envs = [env for env in BUDGETS if any(row["env"] == env for row in rows)]
     envs += sorted({row["env"] for row in rows} - set(envs))
     algos = [a for a in ALGOS if any(row["algo"] == a for row in rows)]

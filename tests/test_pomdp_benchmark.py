@@ -148,3 +148,16 @@ def test_the_table_of_final_returns(pomdp, tmp_path):
     assert "| recurrentppo | -250.0 ± 50.0 (n = 2) | -300.0 (0), -200.0 (1) | 8, 8 | - |" in lines
     assert not any("remaster-lstm" in line for line in lines)
     assert "| RecurrentPPO, the RL Zoo's `benchmark.md` | -217.9 ± 140.1 (std) | | | |" in lines
+
+
+def test_the_curves_leave_out_unfinished_runs(pomdp, tmp_path, capsys):
+    with open(tmp_path / "pomdp.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=pomdp.COLUMNS)
+        writer.writeheader()
+        for seed, last in ((0, BUDGET), (1, BUDGET), (2, BUDGET // 2)):
+            for steps in (0, BUDGET // 2, last):
+                writer.writerow(dict(env=ENV, algo="remaster", seed=seed, timesteps=steps, mean_return=-steps,
+                                     std_return=1.0, wall_minutes=steps / 100))  # fmt: skip
+    pomdp.plot(tmp_path / "pomdp.csv", tmp_path / "pomdp.png")
+    assert (tmp_path / "pomdp.png").stat().st_size > 0
+    assert f"left out, unfinished: {ENV} remaster 2" in capsys.readouterr().out
