@@ -32,15 +32,18 @@ over the sessions of a resumed run). The zoo's logs (monitor files, config, fina
 ``<algo>/seed_<s>/``.
 
 Resumable: a finished (env, algo, seed), one with a row at its budget, is skipped. After every
-evaluation an unfinished run writes a checkpoint (``<algo>/seed_<s>/checkpoint_<env>/``: the model
-with its optimiser state, the replay buffer of an off-policy algorithm, the ``VecNormalize``
-statistics and the evaluation schedule; local, ~100-400 MB with a replay buffer), so a killed run
-(``kill -TERM``) goes on from its last evaluation: its rows up to there are kept, later ones dropped.
-A resume is not the uninterrupted run: the episodes in progress are cut (the envs are reset; the
-Box2D and Monitor-wrapped envs cannot be copied), the generators are seeded anew (seed * 1000 +
-the resume's number) and the zoo's logs go on in its next ``<env>_<n>`` folder;
-``checkpoint_<env>/state.json`` counts the resumes and the checkpoint is removed when the run
-finishes. Without a checkpoint an unfinished run's rows are dropped and it starts again.
+evaluation, at the next rollout start (after that rollout's training: the buffer holds every step and
+no update is half done), an unfinished run writes a checkpoint (``<algo>/seed_<s>/checkpoint_<env>/``:
+the model with its optimiser state, the replay buffer of an off-policy algorithm, the ``VecNormalize``
+statistics, the evaluation schedule and the run's settings; local, ~100-400 MB with a replay buffer),
+so a killed run (``kill -TERM``) goes on from there: its rows up to that evaluation are kept, later
+ones dropped. A resume is not the uninterrupted run: the episodes in progress are cut (the envs are
+reset; the Box2D and Monitor-wrapped envs cannot be copied), the generators are seeded anew
+(``resume_seed``) and the zoo's logs go on in its next ``<env>_<n>`` folder; ``state.json`` counts
+the resumes. A checkpoint made with another budget, evaluation interval or hyperparameters, or
+whose last evaluation is not in ``--out``, is refused with an error (remove it to start the run
+again). The checkpoint is removed when the run finishes. Without a checkpoint an unfinished run's
+rows are dropped and it starts again.
 
 Several processes may work on the same ``--out`` and ``--log-folder`` at once (2 cores: two or three
 processes): each run is locked while it runs (``<algo>/seed_<s>/.<env>.lock``), a process skips a
@@ -176,17 +179,21 @@ def checkpoint_dir(log_folder: str | Path, env_id: str, label: str, seed: int) -
 
 
 def read_checkpoint(folder: Path) -> dict[str, Any] | None:
-    """The checkpoint's state (None: no complete checkpoint there)."""
-    try:
-        return json.loads((folder / CHECKPOINT_STATE).read_text())
-    except (OSError, ValueError):
+    """The checkpoint's state (None: no checkpoint there). A kill between ``write_checkpoint``'s two
+    renames leaves the previous checkpoint as ``.old``: it is put back."""
+    old = folder.with_name(folder.name + ".old")
+    if not folder.exists() and (old / CHECKPOINT_STATE).is_file():
+        old.rename(folder)
+    path = folder / CHECKPOINT_STATE
+    if not path.is_file():
         return None
+    return json.loads(path.read_text())  # a corrupt state is an error, not a reason to start again
 
 
 def write_checkpoint(folder: Path, model: Any, state: dict[str, Any]) -> None:
     """Model (with its optimiser state), replay buffer, ``VecNormalize`` statistics and ``state``,
-    written beside ``folder`` and then moved into its place, so that a kill leaves the old one or
-    the new one whole."""
+    written beside ``folder`` and then moved into its place: a kill leaves the old one or the new
+    one whole (``read_checkpoint`` finds either)."""
     partial = folder.with_name(folder.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
@@ -205,23 +212,52 @@ def write_checkpoint(folder: Path, model: Any, state: dict[str, Any]) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def remove_checkpoint(folder: Path) -> None:
+    for path in (folder, folder.with_name(folder.name + ".partial"), folder.with_name(folder.name + ".old")):
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def resume_seed(seed: int, resumes: int) -> int:
+    """The generators' seed after the ``resumes``-th resume: from a seed sequence of both, so that
+    it is no other run's seed."""
+    return int(np.random.SeedSequence([seed, resumes]).generate_state(1)[0])
+
+
 def resume_model(model: Any, folder: Path, seed: int) -> Any:
     """The checkpointed model in place of the zoo's new ``model``, on the zoo's envs (with the
     checkpoint's ``VecNormalize`` statistics), seeded with ``seed``; its next ``learn`` resets the
     envs (the episodes in progress at the checkpoint are cut)."""
     from stable_baselines3.common.vec_env import VecNormalize
 
-    env = model.get_env()
-    if isinstance(env, VecNormalize):
-        env = VecNormalize.load(str(folder / "vecnormalize.pkl"), env.venv)
-    resumed = type(model).load(folder / "model.zip", env=env, device=model.device, seed=seed)
+    normalize, saved = model.get_vec_normalize_env(), folder / "vecnormalize.pkl"
+    if (normalize is None) == saved.is_file():
+        has = "has" if saved.is_file() else "lacks"
+        env = "does not normalise" if normalize is None else "normalises"
+        raise RuntimeError(f"{folder}: the checkpoint {has} VecNormalize statistics and the zoo's env {env}")
+    if normalize is not None:
+        statistics = VecNormalize.load(str(saved), normalize.venv)
+        normalize.obs_rms, normalize.ret_rms = statistics.obs_rms, statistics.ret_rms
+    resumed = type(model).load(folder / "model.zip", env=model.get_env(), device=model.device, seed=seed)
     if (folder / "replay_buffer.pkl").is_file():
         resumed.load_replay_buffer(folder / "replay_buffer.pkl")
     resumed._last_obs = None  # the next learn resets the envs: the saved observation is of the old ones
     return resumed
 
 
-def zoo_hyperparams(algo: Algo, env_id: str) -> tuple[dict[str, Any] | None, str | None]:
+def run_settings(env_id: str, label: str, budget: int, interval: int) -> dict[str, Any]:
+    """What a checkpoint must have been made with to be resumed: the budget, the evaluation
+    interval and the hyperparameters (the zoo file's entry for the env and the -params)."""
+    import yaml
+
+    hyperparams, conf = zoo_hyperparams(ALGOS[label], env_id, quiet=True)
+    with open(conf) as file:
+        entries = yaml.safe_load(file)
+    entry = entries.get(env_id, entries.get("default", {}))
+    # JSON's view of them, as the checkpoint's state.json holds them
+    return json.loads(json.dumps(dict(budget=budget, interval=interval, entry=entry, params=hyperparams or {})))
+
+
+def zoo_hyperparams(algo: Algo, env_id: str, quiet: bool = False) -> tuple[dict[str, Any] | None, str]:
     """
     The -params and --conf-file of ``algo`` on ``env_id``. Where the zoo's file has no entry for
     ``env_id`` but one for another version of it (``LunarLanderContinuousNoVel-v2`` for ``-v3``),
@@ -244,7 +280,8 @@ def zoo_hyperparams(algo: Algo, env_id: str) -> tuple[dict[str, Any] | None, str
         name = env_id.rsplit("-v", 1)[0]
         others = sorted(key for key in entries if key.rsplit("-v", 1)[0] == name)
         if others:
-            print(f"  {algo.zoo_algo}: no entry for {env_id} in {conf}, using {others[-1]}'s")
+            if not quiet:
+                print(f"  {algo.zoo_algo}: no entry for {env_id} in {conf}, using {others[-1]}'s")
             hyperparams = {**entries[others[-1]], **hyperparams}
     return hyperparams or None, conf
 
@@ -289,10 +326,11 @@ def run_one(
     checkpoint = checkpoint_dir(options.log_folder, env_id, label, seed)
     resumes = 0 if resume is None else resume["resumes"] + 1
     if resume is not None:
-        model = resume_model(model, checkpoint, seed * 1000 + resumes)
+        model = resume_model(model, checkpoint, resume_seed(seed, resumes))
         print(f"  resumed at {model.num_timesteps} steps from {checkpoint} (resume {resumes})", flush=True)
     eval_env = manager.create_envs(options.n_eval_envs, eval_env=True)
     interval = max(budget // options.n_evals, 1)
+    settings = run_settings(env_id, label, budget, interval)
     out = Path(options.out)
 
     class Evaluations(BaseCallback):
@@ -341,16 +379,23 @@ def run_one(
             self.last_eval = self.num_timesteps
             while self.next_eval <= self.num_timesteps:
                 self.next_eval += interval
-            if self.last_eval < budget:  # a resume goes on from here
+            self.checkpoint_due = self.num_timesteps > 0
+
+        def _on_rollout_start(self) -> None:
+            # Between two rollouts, after the last one's training: the buffer holds every step taken
+            # and no update is half done (an evaluation comes in the middle of a rollout)
+            if self.checkpoint_due:
                 began = time.perf_counter()
                 write_checkpoint(checkpoint, self.model, dict(
-                    timesteps=self.num_timesteps, next_eval=self.next_eval, last_eval=self.last_eval,
-                    train_seconds=self.train_seconds(), resumes=resumes,
+                    timesteps=self.model.num_timesteps, next_eval=self.next_eval, last_eval=self.last_eval,
+                    train_seconds=self.train_seconds(), resumes=resumes, settings=settings,
                 ))  # fmt: skip
                 self.eval_seconds += time.perf_counter() - began
+                self.checkpoint_due = False
 
         def _on_training_start(self) -> None:
             self.start = time.perf_counter()
+            self.checkpoint_due = False
             if resume is None:
                 self.evaluate()  # before any training: the curve's first point
 
@@ -360,18 +405,34 @@ def run_one(
                 self.evaluate()
             return True
 
-        def _on_training_end(self) -> None:
-            if self.last_eval < budget <= self.num_timesteps:
-                self.evaluate()
-
     # manager.learn's model.learn, going on from a checkpoint's step (the schedules' progress too:
     # it is num_timesteps / budget)
-    model.learn(budget - model.num_timesteps, callback=[Evaluations(), *manager.callbacks], log_interval=None,
+    evaluations = Evaluations()
+    model.learn(budget - model.num_timesteps, callback=[evaluations, *manager.callbacks], log_interval=None,
                 reset_num_timesteps=resume is None)  # fmt: skip
+    manager.save_trained_model(model)  # before the last row, which marks the run finished
+    if evaluations.last_eval < budget <= model.num_timesteps:
+        evaluations.num_timesteps = model.num_timesteps
+        evaluations.evaluate()
     model.env.close()
-    manager.save_trained_model(model)
     eval_env.close()
-    shutil.rmtree(checkpoint, ignore_errors=True)
+    remove_checkpoint(checkpoint)
+
+
+def check_resumable(
+    state: dict[str, Any], folder: Path, rows: list[dict[str, str]], key: tuple[str, str, int], budget: int,
+    options: argparse.Namespace,
+) -> None:
+    """Refuse a checkpoint of other settings, or one whose last evaluation is not in the CSV (a
+    checkpoint of another ``--out``): resuming it would mix two experiments in one run's rows."""
+    expected = run_settings(*key[:2], budget, max(budget // options.n_evals, 1))
+    problem = None
+    if state.get("settings") != expected:
+        problem = f"it was made with other settings ({state.get('settings')} against {expected})"
+    elif not any(run_key(row) == key and int(row["timesteps"]) == state["last_eval"] for row in rows):
+        problem = f"its last evaluation (step {state['last_eval']}) is not in {options.out}"
+    if problem is not None:
+        raise SystemExit(f"{folder}: {problem}; remove the folder to run {' '.join(map(str, key))} from the start")
 
 
 def run(options: argparse.Namespace) -> None:
@@ -392,24 +453,23 @@ def run(options: argparse.Namespace) -> None:
             if not acquired:  # two processes may share a sweep: each run goes to the first one there
                 print(f"{env_id} {label} seed {seed}: running in another process, skipped", flush=True)
                 continue
+            checkpoint = checkpoint_dir(options.log_folder, *key)
             with csv_lock(out):
                 rows = read_rows(out)
                 if key in finished_runs(rows, budgets):
                     print(f"{env_id} {label} seed {seed}: done, skipped")
+                    remove_checkpoint(checkpoint)  # one a kill after the last row left
                     continue
-                state = read_checkpoint(checkpoint_dir(options.log_folder, *key))
-                # A checkpoint resumes only where the CSV has its evaluation (the same run's rows)
-                if state is not None and not any(
-                    run_key(row) == key and int(row["timesteps"]) == state["timesteps"] for row in rows
-                ):
-                    state = None
-                keep_rows(out, rows, {key: -1 if state is None else state["timesteps"]})
+                state = read_checkpoint(checkpoint)
+                if state is not None:
+                    check_resumable(state, checkpoint, rows, key, budgets[env_id], options)
+                keep_rows(out, rows, {key: -1 if state is None else state["last_eval"]})
             print(f"{env_id} {label} seed {seed}: {budgets[env_id]} steps", flush=True)
             run_one(env_id, label, seed, budgets[env_id], options, resume=state)
 
 
 # ----- plot ---------------------------------------------------------------------------------------
-def plot(csv_path: Path, png_path: Path) -> None:
+def plot(csv_path: Path, png_path: Path, budgets: dict[str, int] = BUDGETS) -> None:
     """Learning curves from the CSV: mean +- S.E.M. over seeds per algorithm, one panel per env, of the
     finished runs (a row at the budget)."""
     import matplotlib
@@ -418,7 +478,7 @@ def plot(csv_path: Path, png_path: Path) -> None:
     from matplotlib import pyplot as plt
 
     rows = read_rows(csv_path)
-    finished = finished_runs(rows, BUDGETS)
+    finished = finished_runs(rows, budgets)
     for key in sorted({run_key(row) for row in rows} - finished):
         print(f"left out, unfinished: {' '.join(map(str, key))}")
     rows = [row for row in rows if run_key(row) in finished]
@@ -466,31 +526,33 @@ def plot(csv_path: Path, png_path: Path) -> None:
 ZOO_RECURRENTPPO = {"PendulumNoVel-v1": "-217.9 ± 140.1", "MountainCarContinuousNoVel-v0": "91.5 ± 1.8"}
 
 
-def final_rows(rows: list[dict[str, str]]) -> dict[tuple[str, str], dict[int, dict[str, float]]]:
+def final_rows(
+    rows: list[dict[str, str]], budgets: dict[str, int] = BUDGETS
+) -> dict[tuple[str, str], dict[int, dict[str, float]]]:
     """(env, algo) -> seed -> the finished run's last evaluation (``mean_return``, ``wall_minutes``)."""
     finals: dict[tuple[str, str], dict[int, dict[str, float]]] = {}
     for row in rows:
         env_id, algo, seed = run_key(row)
-        if env_id in BUDGETS and int(row["timesteps"]) >= BUDGETS[env_id]:
+        if env_id in budgets and int(row["timesteps"]) >= budgets[env_id]:
             finals.setdefault((env_id, algo), {})[seed] = {
                 "mean_return": float(row["mean_return"]), "wall_minutes": float(row["wall_minutes"])
             }  # fmt: skip
     return finals
 
 
-def table(csv_path: Path) -> str:
+def table(csv_path: Path, budgets: dict[str, int] = BUDGETS) -> str:
     """The README's tables: per env, each algorithm's final return (mean +- S.E.M. over its finished
     seeds, and every seed), its wall minutes per seed, Welch's t-test of ReMASTER and of its LSTM
     core against RecurrentPPO, and the zoo's published RecurrentPPO number."""
     from scipy import stats
 
-    finals = final_rows(read_rows(csv_path))
+    finals = final_rows(read_rows(csv_path), budgets)
     lines = []
-    for env_id in BUDGETS:
+    for env_id in budgets:
         algos = [algo for algo in ALGOS if (env_id, algo) in finals]
         if not algos:
             continue
-        lines += [f"| {env_id}, {BUDGETS[env_id]:,} steps | mean ± S.E.M. | per seed | wall minutes per seed |"
+        lines += [f"| {env_id}, {budgets[env_id]:,} steps | mean ± S.E.M. | per seed | wall minutes per seed |"
                   " Welch's p against RecurrentPPO |", "|---|---|---|---|---|"]  # fmt: skip
         baseline = [run["mean_return"] for run in finals.get((env_id, "recurrentppo"), {}).values()]
         for algo in algos:
@@ -530,14 +592,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--table", action="store_true", help="only print the final returns of --out (markdown)")
     parser.add_argument("--png", default=None, help="the figure (default: --out with .png)")
     options = parser.parse_args(argv)
-    if options.plot:
-        plot(Path(options.out), Path(options.png) if options.png else Path(options.out).with_suffix(".png"))
-        return
-    if options.table:
-        print(table(Path(options.out)))
-        return
     if not (options.timesteps_scale > 0 and options.n_evals >= 1 and options.eval_episodes >= 1):
         parser.error("--timesteps-scale must be > 0, --n-evals and --eval-episodes >= 1")
+    budgets = {env: max(round(budget * options.timesteps_scale), 1) for env, budget in BUDGETS.items()}
+    if options.plot:
+        png = Path(options.png) if options.png else Path(options.out).with_suffix(".png")
+        plot(Path(options.out), png, budgets)
+        return
+    if options.table:
+        print(table(Path(options.out), budgets))
+        return
     run(options)
 
 

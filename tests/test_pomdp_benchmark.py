@@ -51,24 +51,37 @@ def rows_of(tmp_path):
 @pytest.mark.parametrize("label", ["remaster", "recurrentppo"])
 def test_a_killed_run_goes_on_from_its_last_evaluation(pomdp, tmp_path, monkeypatch, label):
     # The kill comes after the evaluation at 400 steps is in the CSV and before its checkpoint is written:
-    # the checkpoint is the one of 200 steps
+    # the checkpoint is the one after 200 steps
     write_checkpoint, calls = pomdp.write_checkpoint, []
 
-    def killed_at_the_third(folder, model, state):
+    def killed_at_the_second(folder, model, state):
         calls.append(state["timesteps"])
-        if len(calls) == 3:
+        if len(calls) == 2:
             raise Killed
         write_checkpoint(folder, model, state)
 
-    monkeypatch.setattr(pomdp, "write_checkpoint", killed_at_the_third)
+    monkeypatch.setattr(pomdp, "write_checkpoint", killed_at_the_second)
     with pytest.raises(Killed):
         benchmark(pomdp, tmp_path, label)
     checkpoint = pomdp.checkpoint_dir(tmp_path / "logs", ENV, label, 3)
     state = pomdp.read_checkpoint(checkpoint)
-    assert [int(row["timesteps"]) for row in rows_of(tmp_path)][-1] > state["timesteps"] >= 200
+    # Taken at the first rollout start after the evaluation at 200 steps
+    assert [int(row["timesteps"]) for row in rows_of(tmp_path)][-1] > state["last_eval"] == 200
+    assert state["timesteps"] >= state["last_eval"]
     assert state["resumes"] == 0 and (checkpoint / "model.zip").is_file()
     assert (checkpoint / "replay_buffer.pkl").is_file() == (label == "remaster")
     assert (checkpoint / "vecnormalize.pkl").is_file()  # the zoo entry normalises
+
+    # A checkpoint of other settings is refused, with the CSV untouched
+    state_file = checkpoint / pomdp.CHECKPOINT_STATE
+    good, before = state_file.read_text(), rows_of(tmp_path)
+    state_file.write_text(good.replace('"budget": 800', '"budget": 900'))
+    with pytest.raises(SystemExit, match="made with other settings"):
+        benchmark(pomdp, tmp_path, label)
+    assert rows_of(tmp_path) == before
+    state_file.write_text(good)
+    # A kill between write_checkpoint's renames leaves the checkpoint as .old: it is found there
+    checkpoint.rename(checkpoint.with_name(checkpoint.name + ".old"))
 
     monkeypatch.setattr(pomdp, "write_checkpoint", write_checkpoint)
     resume_model, resumed = pomdp.resume_model, []
@@ -83,9 +96,9 @@ def test_a_killed_run_goes_on_from_its_last_evaluation(pomdp, tmp_path, monkeypa
     benchmark(pomdp, tmp_path, label)
     # The checkpoint's step counter, replay buffer and normalisation statistics, with a new seed
     ((seed, timesteps, buffer, normalized),) = resumed
-    assert seed == 3 * 1000 + 1 and timesteps == state["timesteps"]
-    if label == "remaster":  # the transitions before it (SB3 stores a step's after its callbacks)
-        assert timesteps - 1 <= buffer <= timesteps
+    assert seed == pomdp.resume_seed(3, 1) and timesteps == state["timesteps"]
+    if label == "remaster":  # every step taken (the checkpoint comes between two rollouts)
+        assert buffer == timesteps
     assert normalized == pytest.approx(timesteps, abs=2)  # not a new VecNormalize's 1e-4
     rows = rows_of(tmp_path)
     steps = [int(row["timesteps"]) for row in rows]
@@ -110,7 +123,7 @@ def test_a_killed_run_without_a_checkpoint_starts_again(pomdp, tmp_path, monkeyp
     monkeypatch.setattr(pomdp, "write_checkpoint", killed)
     with pytest.raises(Killed):
         benchmark(pomdp, tmp_path, "remaster")
-    assert [row["timesteps"] for row in rows_of(tmp_path)] == ["0"]  # evaluated, never checkpointed
+    assert [row["timesteps"] for row in rows_of(tmp_path)] == ["0", "200"]  # evaluated, never checkpointed
     monkeypatch.setattr(pomdp, "write_checkpoint", write_checkpoint)
     monkeypatch.setitem(pomdp.BUDGETS, ENV, 400)
     benchmark(pomdp, tmp_path, "remaster")
