@@ -41,8 +41,9 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
             for tag in DIAGNOSTIC_TAGS.values():
                 writer.add_scalar(tag, float(timesteps), int(timesteps))
     writer.close()
-    summary = REPO / "results" / "reliability" / "summary.csv"
-    committed = summary.read_bytes() if summary.exists() else None
+    # The reliability study's own folders: its baseline arm is seed 7 there, not the page's runs
+    seven = run_experiment("remaster", 7, tmp_path / "baseline", protocol=TINY_PROTOCOL, overrides=TINY)
+    assert seven.status == "finished"
     doc = tmp_path / "results.md"
     discussion = tmp_path / "discussion.md"
     discussion.write_text("## Discussion\n\nHand-written.\n")
@@ -50,7 +51,8 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
         [
             "--results", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--doc", str(doc),
             "--discussion", str(discussion), "--consistency-episodes", "4", "--clamp-episodes", "2",
-            "--allow-overrides",
+            "--allow-overrides", "--reliability", str(tmp_path / "reliability"),
+            "--reliability-baseline", str(tmp_path / "baseline"),
         ]
     )
     assert code == 0
@@ -59,11 +61,11 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
     assert f"from the runs in `{tmp_path / 'runs'}`" in page
     assert "at the paper's settings (the `ReMASTER` defaults, `docs/experiments.md`) except `overrides {" in page
     assert "ReMASTER seeds 0, 1)" in page and "(LSTM seed 0)" in page  # its own level sizes: another change
-    # The study's section takes its baseline from its own folders, not from --results, and leaves the
-    # committed summary as it is
-    if committed is not None:
-        assert "| baseline | 0 |" in page
-        assert summary.read_bytes() == committed
+    assert "; not the paper's protocol (its phases are in its config.json)" in page  # every departure
+    # The study's section takes its baseline from its own folders, not from --results
+    assert "## Why agents collapse" in page and "| baseline | 7 |" in page and "| baseline | 0 |" not in page
+    with open(tmp_path / "reliability" / "summary.csv", newline="") as file:
+        assert [(row["arm"], row["seed"]) for row in csv.DictReader(file)] == [("baseline", "7")]
     for heading in ("## The paper's claims against ours", "## Success rate", "Table 1", "## Discussion"):
         assert heading in page
     assert "| ReMASTER | 2 | 2 | 2 | 0, 1 |" in page  # two seeds finished every phase
@@ -100,18 +102,15 @@ def test_the_committed_results_regenerate(tmp_path, paper_results):
     results = REPO / "results" / "protocol"
     if not any(results.rglob("episodes.csv")):
         pytest.skip("no runs committed")
-    summary = REPO / "results" / "reliability" / "summary.csv"
-    committed = summary.read_bytes() if summary.exists() else None
     doc = tmp_path / "results.md"
+    # Without the study's section, which would rewrite the checkout's results/reliability/summary.csv
+    # (test_reliability.py tests it)
     assert paper_results.main(["--results", str(results), "--out", str(tmp_path / "out"), "--doc", str(doc),
-                               "--skip-analyses"]) == 0
+                               "--skip-analyses", "--skip-reliability"]) == 0
     page = doc.read_text()
     assert "| ReMASTER |" in page
     assert "from the runs in `results/protocol`" in page and "at the paper's settings (the `ReMASTER` defaults" in page
     assert "except `" not in page
-    if committed is not None:  # the study's section rewrites its summary from its own folders, unchanged
-        assert "## Why agents collapse" in page
-        assert summary.read_bytes() == committed
 
 
 def test_a_page_without_the_reliability_study(tmp_path, paper_results):

@@ -603,7 +603,8 @@ def relearn(
             run_dir = RunDir.of(root / arm.name, variant, seed)
             started = run_dir.episodes_path.exists()
             if variant == "remaster" and started and len(phase1_success(run_dir.root)) < protocol.phases[0].episodes:
-                log(f"{arm.name} remaster seed {seed}: phase 1 unfinished or stopped; decide it with `run` first")
+                log(f"{arm.name} remaster seed {seed}: phase 1 unfinished, stopped or running elsewhere; "
+                    "decide it with `run` first")
                 continue
             try:
                 result = run_experiment(
