@@ -121,18 +121,25 @@ def run_key(row: dict[str, Any]) -> tuple[str, str, int]:
     return row["env"], row["algo"], int(row["seed"])
 
 
+def at_budget(row: dict[str, str], budgets: dict[str, int]) -> bool:
+    """Whether the row is an evaluation at (or past) its env's budget: the last of a finished run."""
+    return row["env"] in budgets and int(row["timesteps"]) >= budgets[row["env"]]
+
+
 def finished_runs(rows: list[dict[str, str]], budgets: dict[str, int]) -> set[tuple[str, str, int]]:
     """The (env, algo, seed) with an evaluation at (or past) their budget."""
-    return {
-        run_key(row) for row in rows if row["env"] in budgets and int(row["timesteps"]) >= budgets[row["env"]]
-    }
+    return {run_key(row) for row in rows if at_budget(row, budgets)}
 
 
-def keep_rows(path: Path, rows: list[dict[str, str]], keep_until: dict[tuple[str, str, int], int]) -> None:
-    """Rewrite ``path`` without the rows of ``keep_until``'s runs past their step (-1: every row of
-    the run goes, it starts again; a resumed run keeps its rows up to its checkpoint). Under
-    :func:`csv_lock`."""
-    keep = [row for row in rows if int(row["timesteps"]) <= keep_until.get(run_key(row), int(row["timesteps"]))]
+def seed_folder(log_folder: str | Path, label: str, seed: int) -> Path:
+    """Where a seed's zoo logs, checkpoints and run locks go."""
+    return Path(log_folder) / label / f"seed_{seed}"
+
+
+def keep_rows(path: Path, rows: list[dict[str, str]], key: tuple[str, str, int], until: int) -> None:
+    """Rewrite ``path`` without the rows of run ``key`` past step ``until`` (-1: every row of the run
+    goes, it starts again; a resumed run keeps its rows up to its checkpoint). Under :func:`csv_lock`."""
+    keep = [row for row in rows if run_key(row) != key or int(row["timesteps"]) <= until]
     if len(keep) != len(rows):
         partial = path.with_name(path.name + ".partial")
         with partial.open("w", newline="") as file:
@@ -156,7 +163,7 @@ def csv_lock(path: Path) -> Iterator[None]:
 @contextlib.contextmanager
 def run_lock(log_folder: str | Path, env_id: str, label: str, seed: int) -> Iterator[bool]:
     """Whether this process has the run (False: another one is running it); held until the end."""
-    folder = Path(log_folder) / label / f"seed_{seed}"
+    folder = seed_folder(log_folder, label, seed)
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / f".{env_id}.lock", "a") as lock:
         try:
@@ -175,7 +182,7 @@ CHECKPOINT_STATE = "state.json"
 
 
 def checkpoint_dir(log_folder: str | Path, env_id: str, label: str, seed: int) -> Path:
-    return Path(log_folder) / label / f"seed_{seed}" / f"checkpoint_{env_id}"
+    return seed_folder(log_folder, label, seed) / f"checkpoint_{env_id}"
 
 
 def read_checkpoint(folder: Path) -> dict[str, Any] | None:
@@ -244,9 +251,10 @@ def resume_model(model: Any, folder: Path, seed: int) -> Any:
     return resumed
 
 
-def run_settings(env_id: str, label: str, budget: int, interval: int) -> dict[str, Any]:
-    """What a checkpoint must have been made with to be resumed: the budget, the evaluation
-    interval and the hyperparameters (the zoo file's entry for the env and the -params)."""
+def run_settings(env_id: str, label: str, budget: int, n_evals: int) -> dict[str, Any]:
+    """What a run is made with, which its checkpoint must match to be resumed: the budget, the
+    evaluation interval (``budget / n_evals``) and the hyperparameters (the zoo file's entry for
+    the env and the -params)."""
     import yaml
 
     hyperparams, conf = zoo_hyperparams(ALGOS[label], env_id, quiet=True)
@@ -254,6 +262,7 @@ def run_settings(env_id: str, label: str, budget: int, interval: int) -> dict[st
         entries = yaml.safe_load(file)
     entry = entries.get(env_id, entries.get("default", {}))
     # JSON's view of them, as the checkpoint's state.json holds them
+    interval = max(budget // n_evals, 1)
     return json.loads(json.dumps(dict(budget=budget, interval=interval, entry=entry, params=hyperparams or {})))
 
 
@@ -287,10 +296,11 @@ def zoo_hyperparams(algo: Algo, env_id: str, quiet: bool = False) -> tuple[dict[
 
 
 def run_one(
-    env_id: str, label: str, seed: int, budget: int, options: argparse.Namespace, resume: dict[str, Any] | None = None
+    env_id: str, label: str, seed: int, settings: dict[str, Any], options: argparse.Namespace,
+    resume: dict[str, Any] | None = None,
 ) -> None:
-    """Train one (env, algo, seed) through rl-zoo3's ExperimentManager, appending its evaluations;
-    from its checkpoint where ``resume`` (the checkpoint's state) is given."""
+    """Train one (env, algo, seed) with its ``run_settings`` through rl-zoo3's ExperimentManager,
+    appending its evaluations; from its checkpoint where ``resume`` (the checkpoint's state) is given."""
     import torch as th
     from rl_zoo3.exp_manager import ExperimentManager
     from stable_baselines3.common.callbacks import BaseCallback
@@ -299,13 +309,14 @@ def run_one(
     from stable_baselines3.common.vec_env import sync_envs_normalization
 
     algo = ALGOS[label]
+    budget, interval = settings["budget"], settings["interval"]
     hyperparams, conf = zoo_hyperparams(algo, env_id)
     set_random_seed(seed)  # as the zoo's train
     th.set_num_threads(options.num_threads)
     zoo_args = argparse.Namespace(
         env=env_id, algo=algo.zoo_algo, seed=seed, n_timesteps=budget, benchmark=label
     )
-    log_folder = Path(options.log_folder) / label / f"seed_{seed}"
+    log_folder = seed_folder(options.log_folder, label, seed)
     manager = ExperimentManager(
         zoo_args,
         algo.zoo_algo,
@@ -329,8 +340,6 @@ def run_one(
         model = resume_model(model, checkpoint, resume_seed(seed, resumes))
         print(f"  resumed at {model.num_timesteps} steps from {checkpoint} (resume {resumes})", flush=True)
     eval_env = manager.create_envs(options.n_eval_envs, eval_env=True)
-    interval = max(budget // options.n_evals, 1)
-    settings = run_settings(env_id, label, budget, interval)
     out = Path(options.out)
 
     class Evaluations(BaseCallback):
@@ -420,26 +429,25 @@ def run_one(
 
 
 def check_resumable(
-    state: dict[str, Any], folder: Path, rows: list[dict[str, str]], key: tuple[str, str, int], budget: int,
-    options: argparse.Namespace,
+    state: dict[str, Any], folder: Path, rows: list[dict[str, str]], key: tuple[str, str, int],
+    expected: dict[str, Any], out: Path,
 ) -> None:
-    """Refuse a checkpoint of other settings, or one whose last evaluation is not in the CSV (a
-    checkpoint of another ``--out``): resuming it would mix two experiments in one run's rows."""
-    expected = run_settings(*key[:2], budget, max(budget // options.n_evals, 1))
+    """Refuse a checkpoint of other settings than ``expected`` (``run_settings``), or one whose last
+    evaluation is not in the CSV ``out`` (a checkpoint of another ``--out``): resuming it would mix
+    two experiments in one run's rows."""
     problem = None
     if state.get("settings") != expected:
         problem = f"it was made with other settings ({state.get('settings')} against {expected})"
     elif not any(run_key(row) == key and int(row["timesteps"]) == state["last_eval"] for row in rows):
-        problem = f"its last evaluation (step {state['last_eval']}) is not in {options.out}"
+        problem = f"its last evaluation (step {state['last_eval']}) is not in {out}"
     if problem is not None:
         raise SystemExit(f"{folder}: {problem}; remove the folder to run {' '.join(map(str, key))} from the start")
 
 
-def run(options: argparse.Namespace) -> None:
+def run(options: argparse.Namespace, budgets: dict[str, int]) -> None:
     import sb3_remaster.zoo
 
     sb3_remaster.zoo.register_remaster()  # also registers the zoo's NoVel envs
-    budgets = {env: max(round(BUDGETS[env] * options.timesteps_scale), 1) for env in options.envs}
     out = Path(options.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if options.log_folder is None:
@@ -460,12 +468,13 @@ def run(options: argparse.Namespace) -> None:
                     print(f"{env_id} {label} seed {seed}: done, skipped")
                     remove_checkpoint(checkpoint)  # one a kill after the last row left
                     continue
+                settings = run_settings(env_id, label, budgets[env_id], options.n_evals)
                 state = read_checkpoint(checkpoint)
                 if state is not None:
-                    check_resumable(state, checkpoint, rows, key, budgets[env_id], options)
-                keep_rows(out, rows, {key: -1 if state is None else state["last_eval"]})
+                    check_resumable(state, checkpoint, rows, key, settings, out)
+                keep_rows(out, rows, key, -1 if state is None else state["last_eval"])
             print(f"{env_id} {label} seed {seed}: {budgets[env_id]} steps", flush=True)
-            run_one(env_id, label, seed, budgets[env_id], options, resume=state)
+            run_one(env_id, label, seed, settings, options, resume=state)
 
 
 # ----- plot ---------------------------------------------------------------------------------------
@@ -533,7 +542,7 @@ def final_rows(
     finals: dict[tuple[str, str], dict[int, dict[str, float]]] = {}
     for row in rows:
         env_id, algo, seed = run_key(row)
-        if env_id in budgets and int(row["timesteps"]) >= budgets[env_id]:
+        if at_budget(row, budgets):
             finals.setdefault((env_id, algo), {})[seed] = {
                 "mean_return": float(row["mean_return"]), "wall_minutes": float(row["wall_minutes"])
             }  # fmt: skip
@@ -602,7 +611,7 @@ def main(argv: list[str] | None = None) -> None:
     if options.table:
         print(table(Path(options.out), budgets))
         return
-    run(options)
+    run(options, budgets)
 
 
 if __name__ == "__main__":

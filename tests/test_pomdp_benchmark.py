@@ -140,20 +140,24 @@ def test_a_run_held_by_another_process_is_skipped(pomdp, tmp_path, capsys):
     assert not (tmp_path / "pomdp.csv").exists()
 
 
+def write_evaluations(pomdp, path, evaluations):
+    """A benchmark CSV of (algo, seed, timesteps, mean_return) evaluations on ENV (a minute per 100 steps)."""
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=pomdp.COLUMNS)
+        writer.writeheader()
+        for algo, seed, steps, mean_return in evaluations:
+            writer.writerow(dict(env=ENV, algo=algo, seed=seed, timesteps=steps, mean_return=mean_return,
+                                 std_return=1.0, wall_minutes=steps / 100))  # fmt: skip
+
+
 def test_the_table_of_final_returns(pomdp, tmp_path):
     from scipy import stats
 
     finals = {"remaster": [-170.0, -180.0, -175.0], "recurrentppo": [-300.0, -200.0]}
-    with open(tmp_path / "pomdp.csv", "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=pomdp.COLUMNS)
-        writer.writeheader()
-        for algo, returns in finals.items():
-            for seed, value in enumerate(returns):
-                for steps, ret in ((0, -1000.0), (BUDGET, value)):
-                    writer.writerow(dict(env=ENV, algo=algo, seed=seed, timesteps=steps, mean_return=ret,
-                                         std_return=1.0, wall_minutes=steps / 100))  # fmt: skip
-        writer.writerow(dict(env=ENV, algo="remaster-lstm", seed=0, timesteps=BUDGET // 2, mean_return=0.0,
-                             std_return=0.0, wall_minutes=1.0))  # unfinished: not in the table  # fmt: skip
+    evaluations = [(algo, seed, steps, ret) for algo, returns in finals.items() for seed, value in enumerate(returns)
+                   for steps, ret in ((0, -1000.0), (BUDGET, value))]  # fmt: skip
+    evaluations.append(("remaster-lstm", 0, BUDGET // 2, 0.0))  # unfinished: not in the table
+    write_evaluations(pomdp, tmp_path / "pomdp.csv", evaluations)
     lines = pomdp.table(tmp_path / "pomdp.csv").splitlines()
     p = stats.ttest_ind(finals["remaster"], finals["recurrentppo"], equal_var=False).pvalue
     assert lines[0].startswith(f"| {ENV}, 800 steps |")
@@ -164,13 +168,9 @@ def test_the_table_of_final_returns(pomdp, tmp_path):
 
 
 def test_the_curves_leave_out_unfinished_runs(pomdp, tmp_path, capsys):
-    with open(tmp_path / "pomdp.csv", "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=pomdp.COLUMNS)
-        writer.writeheader()
-        for seed, last in ((0, BUDGET), (1, BUDGET), (2, BUDGET // 2)):
-            for steps in (0, BUDGET // 2, last):
-                writer.writerow(dict(env=ENV, algo="remaster", seed=seed, timesteps=steps, mean_return=-steps,
-                                     std_return=1.0, wall_minutes=steps / 100))  # fmt: skip
+    evaluations = [("remaster", seed, steps, -steps) for seed, last in ((0, BUDGET), (1, BUDGET), (2, BUDGET // 2))
+                   for steps in (0, BUDGET // 2, last)]  # fmt: skip
+    write_evaluations(pomdp, tmp_path / "pomdp.csv", evaluations)
     pomdp.plot(tmp_path / "pomdp.csv", tmp_path / "pomdp.png")
     assert (tmp_path / "pomdp.png").stat().st_size > 0
     assert f"left out, unfinished: {ENV} remaster 2" in capsys.readouterr().out
