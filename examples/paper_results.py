@@ -109,6 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             row["episodes_recorded"] = args.consistency_episodes
         report.write_csv(out / "consistency_table.csv", table)
         page.consistency_table = table
+        page.consistency_per_agent = per_agent
         chosen = report.clamp_agent(runs)
         if chosen is not None:
             run, phase = chosen

@@ -97,6 +97,72 @@ def test_final_table_and_its_text():
                                                  "phase1_sem": table[1][1][1], "phase1_n": 1}
 
 
+
+# ----- the claims' tests --------------------------------------------------------------------------
+def test_rank_test_is_the_exact_two_sided_mann_whitney():
+    # 4 against 4, completely separated: 2 of the C(8, 4) = 70 orderings are as extreme
+    assert report.rank_test([0.9, 0.95, 0.97, 0.99], [0.1, 0.2, 0.3, 0.4]) == pytest.approx(2 / 70)
+    assert report.rank_test([0.9], [0.1, 0.2, 0.3, 0.4]) == pytest.approx(2 / 5)
+    assert report.rank_test([], [0.5]) is None
+
+
+def test_paired_test_is_the_paired_t_test():
+    a, b = [0.9, 0.8, 0.85, 0.7], [0.2, 0.3, 0.1, 0.25]
+    differences = np.subtract(a, b)
+    t = differences.mean() / (differences.std(ddof=1) / 2)
+    from scipy.stats import t as student
+
+    assert report.paired_test(a, b) == pytest.approx(2 * student.sf(t, df=3))
+    assert report.paired_test([0.9], [0.1]) is None  # one pair: nothing to test
+    assert report.paired_test([0.5, 0.6], [0.4, 0.5]) is None  # every difference the same: no spread
+    with pytest.raises(ValueError, match="as many values"):
+        report.paired_test([0.5, 0.6], [0.4])
+
+
+def test_difference_verdict():
+    assert report.difference_verdict(True, 4, [0.029]) == "yes (p = 0.029; n=4)"
+    assert report.difference_verdict(True, 6, [0.01, 0.002]) == "yes (p = 0.01, 0.002)"
+    assert report.difference_verdict(True, 4, [0.029, 0.2]) == "not shown (p = 0.029, 0.2; n=4)"
+    assert report.difference_verdict(True, 1, [None]) == "not shown (n=1)"  # untestable
+    assert report.difference_verdict(True, 1, [0.01, None]) == "not shown (p = 0.01, -; n=1)"
+    assert report.difference_verdict(False, 4, [0.029]) == "no (p = 0.029; n=4)"
+
+
+def multi_phase_run(variant, seed, finals, early=None):
+    """A RunData through the phases of ``finals`` (phase -> final success), each phase 4,000
+    episodes: the first 3,000 with the mean ``early[phase]`` (default: the final success), the last
+    1,000 with the final success."""
+    success = {
+        phase: np.r_[np.arange(3000) < round((early or finals)[phase] * 3000), np.arange(1000) < round(final * 1000)]
+        for phase, final in finals.items()
+    }
+    return report.RunData(variant, seed, Path("/nonexistent"), PAPER_PROTOCOL,
+                          {phase: values.astype(int) for phase, values in success.items()}, frozenset(success),
+                          {phase: 0 for phase in success})
+
+
+def test_claims_rows_test_the_claimed_differences(tmp_path):
+    runs = [multi_phase_run("remaster", s, {1: 0.99, 2: 0.9 + s / 100, 3: 0.95}, {1: 0.1 + s / 50, 2: 0.6, 3: 0.7})
+            for s in range(4)]
+    runs += [multi_phase_run("remaster-det", s, {1: 0.9, 2: 0.3 + s / 10, 3: 0.96 + s / 100}) for s in range(4)]
+    runs += [multi_phase_run("lstm", 0, {1: 0.999, 2: 0.8, 3: 0.4})]
+    page = report.PaperResults(runs, tmp_path, tmp_path / "page.md", {}, report.learning_speed_rows(runs), [])
+    claims = report.claims_rows(page)
+
+    def verdict_of(start):
+        (row,) = [row for row in claims if row[0].startswith(start)]
+        return row[3]
+
+    assert verdict_of("Phase 1: ReMASTER's success") == "yes (n=4)"  # the 0.95 threshold: a mean, not tested
+    assert verdict_of("Phase 1: ReMASTER's final") == "yes (p = 0.029; n=4)"  # 4 against 4, separated
+    # phase 2: above ReMASTER-det. (separated, p = 2/70) and above the one LSTM seed, untestably (p = 2/5)
+    assert verdict_of("Phase 2: ReMASTER's final") == "not shown (p = 0.029, 0.4; n=1)"
+    assert verdict_of("Phase 3: ReMASTER's final").startswith("no (p = 0.029, ")  # ReMASTER-det. above
+    assert verdict_of("The LSTM's success falls") == "not shown (n=1)"
+    scratch = [0.1 + s / 50 for s in range(4)]
+    assert verdict_of("Phase 2 relearned") == f"yes (p = {report.paired_test([0.6] * 4, scratch):.2g}; n=4)"
+
+
 # ----- the page's metrics ------------------------------------------------------------------------
 def test_episodes_to_learn():
     success = np.r_[np.zeros(150), np.ones(200)]

@@ -38,6 +38,7 @@ from sb3_remaster.experiments.reporting import (
     final_success,
     load_training_scalars,
     moving_average,
+    rank_test,
     write_csv,
 )
 from sb3_remaster.experiments.run_dir import RunDir, RunLockedError, read_episode_log
@@ -221,17 +222,6 @@ def final_successes(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[float]]
         if row["final_success"] != "":
             finals.setdefault(row["arm"], []).append(float(row["final_success"]))
     return finals
-
-
-def final_success_test(arm: Sequence[float], baseline: Sequence[float]) -> float | None:
-    """Two-sided exact Mann-Whitney U test of an arm's final successes against the baseline's
-    (scipy); ``None`` without a seed on either side. Unlike the collapse counts it also sees a seed
-    that declined without collapsing, and six seeds a side can give p < 0.01."""
-    if not arm or not baseline:
-        return None
-    from scipy.stats import mannwhitneyu
-
-    return float(mannwhitneyu(arm, baseline, alternative="two-sided", method="exact").pvalue)
 
 
 def fisher_exact(a: int, b: int, c: int, d: int) -> float:
@@ -464,7 +454,7 @@ def page_section(
         values = finals.get(arm, [])
         mean = f"{np.mean(values):.3f} ({len(values)})" if values else "-"
         reached = f"{sum(v >= TARGET_SUCCESS for v in values)} / {len(values)}" if values else "-"
-        ranks = final_success_test(values, finals.get("baseline", [])) if arm != "baseline" else None
+        ranks = rank_test(values, finals.get("baseline", [])) if arm != "baseline" else None
         cells = [arm, f"{collapsed} / {total}", "-" if arm == "baseline" else f"{test:.3g}", mean, reached]
         lines.append("| " + " | ".join(cells) + f" | {'-' if ranks is None else f'{ranks:.3g}'} |")
     lines += [

@@ -78,6 +78,36 @@ def mean_sem(values: Iterable[float]) -> tuple[float, float, int]:
     return float(np.mean(finite)), sem, len(finite)
 
 
+#: A claimed difference counts as shown where its two-sided test gives p below this.
+SIGNIFICANCE = 0.05
+
+
+def rank_test(a: Sequence[float], b: Sequence[float]) -> float | None:
+    """Two-sided exact Mann-Whitney U test of two independent samples (e.g. one value per seed of
+    two variants; scipy); ``None`` without a value on either side. With 4 seeds a side its p can go
+    down to 0.029, with 6 to 0.0022."""
+    if not len(a) or not len(b):
+        return None
+    from scipy.stats import mannwhitneyu
+
+    return float(mannwhitneyu(a, b, alternative="two-sided", method="exact").pvalue)
+
+
+def paired_test(a: Sequence[float], b: Sequence[float]) -> float | None:
+    """Two-sided paired t-test of two measurements of the same seeds, in the same order (scipy);
+    ``None`` under two pairs, or where every difference is the same (no spread to test). A paired
+    t-test, not Wilcoxon's signed-rank test, because the exact signed-rank test cannot go below
+    p = 0.125 with 4 pairs."""
+    if len(a) != len(b):
+        raise ValueError(f"a paired test needs as many values on each side, got {len(a)} and {len(b)}")
+    differences = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    if len(differences) < 2 or np.ptp(differences) == 0:
+        return None
+    from scipy.stats import ttest_rel
+
+    return float(ttest_rel(a, b).pvalue)
+
+
 def format_mean_sem(
     mean: float,
     sem: float,
@@ -160,6 +190,27 @@ def _csv_value(value: Any, digits: int | None) -> Any:
 def verdict(met: bool, n: int) -> str:
     """A claim's cell: "yes" or "no", with the count where it is under five seeds."""
     return ("yes" if met else "no") + (f" (n={n})" if n < 5 else "")
+
+
+def difference_verdict(met: bool, n: int, p_values: Sequence[float | None]) -> str:
+    """
+    The cell of a claimed difference: "yes" only where it goes the claimed way and every test of it
+    gives p < ``SIGNIFICANCE``; "not shown" where it goes that way untested or with a larger p;
+    "no" where it goes the other way. The p-values follow.
+
+    :param met: Whether the means go the way the paper claims.
+    :param n: The smallest number of seeds behind the comparison.
+    :param p_values: One two-sided p per comparison (None: not testable, e.g. one seed).
+    """
+    tested = [p for p in p_values if p is not None]
+    shown = met and len(tested) == len(p_values) and all(p < SIGNIFICANCE for p in tested)
+    text = "yes" if shown else "not shown" if met else "no"
+    details = []
+    if tested:
+        details.append("p = " + ", ".join("-" if p is None else f"{p:.2g}" for p in p_values))
+    if n < 5:
+        details.append(f"n={n}")
+    return text + (f" ({'; '.join(details)})" if details else "")
 
 
 def label(variant: str) -> str:
@@ -614,6 +665,8 @@ class PaperResults:
     diagnostics_plot: Mapping[str, Path] | None = None
     #: ``consistency.build_table`` rows (with ``episodes_recorded``); None: not computed.
     consistency_table: Sequence[Mapping[str, Any]] | None = None
+    #: ``consistency_rows``: each agent's consistency per phase and level (the claims' paired test).
+    consistency_per_agent: Sequence[Mapping[str, Any]] = ()
     clamp: ClampReport | None = None
     #: The runs' folder as the page names it (e.g. ``results/protocol``).
     results: str = "results/protocol"
@@ -663,13 +716,19 @@ def claims_rows(report: PaperResults) -> list[list[str]]:
     }
     if "high" in rgb and "low" in rgb:
         high, low = rgb["high"], rgb["low"]
+        by_agent: dict[str, dict[str, float]] = {}
+        for row in report.consistency_per_agent:
+            if row["variant"] == "ReMASTER" and row["phase"] == "RGB":
+                by_agent.setdefault(row["run"], {})[row["level"]] = float(row["consistency"])
+        agents = [levels for levels in by_agent.values() if {"high", "low"} <= levels.keys()]
+        test = paired_test([a["high"] for a in agents], [a["low"] for a in agents])
         target_rows.append(
             [
                 "Phase 1 consistency: high level above low level",
                 "0.95 ± 0.02 against 0.81 ± 0.04 (Table 1, ± std)",
                 f"{format_mean_std(high['mean'], high['std'])} against "
                 f"{format_mean_std(low['mean'], low['std'])} (± std, n={high['n_agents']})",
-                verdict(high["mean"] > low["mean"], int(high["n_agents"])),
+                difference_verdict(high["mean"] > low["mean"], int(high["n_agents"]), [test]),
             ]
         )
     for phase in (1, 2, 3):
@@ -688,20 +747,27 @@ def claims_rows(report: PaperResults) -> list[list[str]]:
         missing = [label(v) for v in others if v not in compared]
         result = "; ".join([f"ReMASTER {_fmt(*ours)}"] + [f"{label(v)} {_fmt(*o)}" for v, o in compared.items()])
         met = all(ours[0] >= o[0] for o in compared.values())
+        tests = [rank_test(finals("remaster", phase), finals(v, phase)) for v in compared]
         note = f" (partial: no {' or '.join(missing)} run yet)" if missing else ""
         n = min([ours[2]] + [o[2] for o in compared.values()])
-        target_rows.append([claim, f"ReMASTER above ({figure})", result, verdict(met, n) + note])
-    lstm = [mean_sem(finals("lstm", phase)) for phase in (1, 2, 3)]
-    if all(value[2] for value in lstm):
+        target_rows.append([claim, f"ReMASTER above ({figure})", result, difference_verdict(met, n, tests) + note])
+    # The LSTM's later phases against its phase 1, on the seeds that finished all three
+    lstm_runs = [run for run in report.runs if run.variant == "lstm" and all(run.complete(k) for k in (1, 2, 3))]
+    if lstm_runs:
+        lstm = {k: [run.final_success(k) for run in lstm_runs] for k in (1, 2, 3)}
         target_rows.append(
             [
-                "The LSTM's success falls in the later phases",
+                "The LSTM's success falls in the later phases: phases 2 and 3 each below phase 1 (same seeds)",
                 (
                     "the alternatives' \"performance and consistency ... decreased significantly in later phases\""
                     " (Table 1 text)"
                 ),
-                " → ".join(_fmt(*value) for value in lstm),
-                verdict(lstm[0][0] > lstm[1][0] > lstm[2][0], min(value[2] for value in lstm)),
+                " → ".join(_fmt(*mean_sem(lstm[k])) for k in (1, 2, 3)),
+                difference_verdict(
+                    all(np.mean(lstm[k]) < np.mean(lstm[1]) for k in (2, 3)),
+                    len(lstm_runs),
+                    [paired_test(lstm[k], lstm[1]) for k in (2, 3)],
+                ),
             ]
         )
     # Relearning against learning from scratch, per seed on the runs that finished both phases
@@ -716,29 +782,33 @@ def claims_rows(report: PaperResults) -> list[list[str]]:
         ]
         if not pairs:
             continue
-        first = mean_sem([a["early_success"] for a, _ in pairs])
-        relearn = mean_sem([b["early_success"] for _, b in pairs])
+        scratch_early = [a["early_success"] for a, _ in pairs]
+        relearn_early = [b["early_success"] for _, b in pairs]
+        first, relearn = mean_sem(scratch_early), mean_sem(relearn_early)
         target_rows.append(
             [
                 f"Phase {phase} relearned faster than phase 1 from scratch: mean success over the first "
                 f"{EARLY_EPISODES:,} episodes of each (same seeds)",
                 "much better sample efficiency (Fig. 4b-d)",
                 f"phase {phase} {_fmt(*relearn)} against phase 1 {_fmt(*first)}",
-                verdict(relearn[0] > first[0], len(pairs)),
+                difference_verdict(relearn[0] > first[0], len(pairs), [paired_test(relearn_early, scratch_early)]),
             ]
         )
     control = report.speed_rows("control", 3)
     relearned = report.speed_rows("remaster", 3)
     if control and relearned:
-        scratch = mean_sem([r["early_success"] for r in control])
-        again = mean_sem([r["early_success"] for r in relearned])
+        control_early = [r["early_success"] for r in control]
+        relearned_early = [r["early_success"] for r in relearned]
+        scratch, again = mean_sem(control_early), mean_sem(relearned_early)
         target_rows.append(
             [
                 "Phase 3 relearned faster than the same task learned from fresh weights with the same "
                 f"schedule (`control`): mean success over the phase's {EARLY_EPISODES:,} episodes",
                 "relearning better (Fig. A4)",
                 f"ReMASTER phase 3 {_fmt(*again)} against control {_fmt(*scratch)}",
-                verdict(again[0] > scratch[0], min(again[2], scratch[2])),
+                difference_verdict(
+                    again[0] > scratch[0], min(again[2], scratch[2]), [rank_test(relearned_early, control_early)]
+                ),
             ]
         )
     return target_rows
@@ -797,7 +867,12 @@ def _claims_section(report: PaperResults) -> list[str]:
         "## The paper's claims against ours\n",
         markdown_table(["claim", "paper", "ours (mean ± S.E.M. over seeds unless noted)", "reproduced"],
                        claims_rows(report)),
-        "\n\"yes (n=1)\" and the like: one seed shows it, which is no test of the claim. The relearning "
+        "\nA claimed difference is \"yes\" only where it goes the paper's way and its two-sided test gives "
+        f"p < {SIGNIFICANCE}: an exact Mann-Whitney U test between variants (independent seeds; against each "
+        "rival, p in the order named), a paired t-test between phases of the same seeds and between the "
+        "levels of the same agents. \"not shown\": it goes the paper's way, but untested (one seed) or "
+        "with a larger p. The 0.95 threshold is the "
+        "paper's claim of a mean, not a difference, and is not tested. The relearning "
         "comparison has the confound of the paper's own (its phase 1 anneals the noise over 3,000 "
         "episodes, phases 2 and 3 over 750); the paper's rigorous comparison is the `control` variant "
         "(Fig. A4: phase 3 from fresh weights with the same schedule).\n",
