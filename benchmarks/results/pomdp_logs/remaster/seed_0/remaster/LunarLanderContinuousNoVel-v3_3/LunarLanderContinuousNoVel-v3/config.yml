@@ -1,0 +1,17 @@
+!!python/object/apply:collections.OrderedDict
+- - - action_noise_decay
+    - 4.0e-06
+  - - buffer_size
+    - 500000
+  - - discount_k
+    - 0.02
+  - - n_timesteps
+    - 1000000.0
+  - - neuronal_noise_decay
+    - 4.0e-06
+  - - noise_schedule_unit
+    - step
+  - - normalize
+    - true
+  - - policy
+    - MtsrnnPolicy
