@@ -516,7 +516,8 @@ def plot(csv_path: Path, png_path: Path, budgets: dict[str, int] = BUDGETS) -> N
             returns = np.array([[points[i][1] for i in range(length)] for points in curves.values()])
             mean = returns.mean(0)
             sem = returns.std(0, ddof=1) / math.sqrt(len(returns)) if len(returns) > 1 else np.zeros(length)
-            ax.plot(steps, mean, color=colours[algo], label=f"{algo} ({len(returns)} seeds)")
+            seeds_text = f"{len(returns)} seed" + ("s" if len(returns) > 1 else "")
+            ax.plot(steps, mean, color=colours[algo], label=f"{algo} ({seeds_text})")
             ax.fill_between(steps, mean - sem, mean + sem, color=colours[algo], alpha=0.25, linewidth=0)
         ax.legend(fontsize="small")  # per panel: the seed counts differ
         ax.set_title(env_id)

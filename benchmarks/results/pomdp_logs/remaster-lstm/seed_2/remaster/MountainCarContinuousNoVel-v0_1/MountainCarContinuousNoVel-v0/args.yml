@@ -1,0 +1,11 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - remaster
+  - - benchmark
+    - remaster-lstm
+  - - env
+    - MountainCarContinuousNoVel-v0
+  - - n_timesteps
+    - 300000
+  - - seed
+    - 2

@@ -1,0 +1,19 @@
+!!python/object/apply:collections.OrderedDict
+- - - action_noise_decay
+    - 1.3e-05
+  - - buffer_size
+    - 300000
+  - - discount_k
+    - 0.01
+  - - n_timesteps
+    - 300000.0
+  - - neuronal_noise_decay
+    - 1.3e-05
+  - - noise_schedule_unit
+    - step
+  - - normalize
+    - true
+  - - policy
+    - MtsrnnPolicy
+  - - policy_kwargs
+    - dict(rnn_type='lstm')
