@@ -80,6 +80,8 @@ def mean_sem(values: Iterable[float]) -> tuple[float, float, int]:
 
 #: A claimed difference counts as shown where its two-sided test gives p below this.
 SIGNIFICANCE = 0.05
+#: A claim's cell names its count of seeds under this many.
+FEW_SEEDS = 5
 
 
 def rank_test(a: Sequence[float], b: Sequence[float]) -> float | None:
@@ -189,7 +191,7 @@ def _csv_value(value: Any, digits: int | None) -> Any:
 
 def verdict(met: bool, n: int) -> str:
     """A claim's cell: "yes" or "no", with the count where it is under five seeds."""
-    return ("yes" if met else "no") + (f" (n={n})" if n < 5 else "")
+    return ("yes" if met else "no") + (f" (n={n})" if n < FEW_SEEDS else "")
 
 
 def difference_verdict(met: bool, n: int, p_values: Sequence[float | None]) -> str:
@@ -208,7 +210,7 @@ def difference_verdict(met: bool, n: int, p_values: Sequence[float | None]) -> s
     details = []
     if tested:
         details.append("p = " + ", ".join("-" if p is None else f"{p:.2g}" for p in p_values))
-    if n < 5:
+    if n < FEW_SEEDS:
         details.append(f"n={n}")
     return text + (f" ({'; '.join(details)})" if details else "")
 
@@ -735,8 +737,9 @@ def claims_rows(report: PaperResults) -> list[list[str]]:
         # The paper: ReMASTER above ReMASTER-det. in all three phases, and above the LSTM in the
         # relearning phases (it claims nothing against the LSTM in phase 1)
         rivals = ("remaster-det",) if phase == 1 else ("remaster-det", "lstm")
-        ours = mean_sem(finals("remaster", phase))
-        others = {v: mean_sem(finals(v, phase)) for v in rivals}
+        values = {v: finals(v, phase) for v in ("remaster", *rivals)}
+        ours = mean_sem(values["remaster"])
+        others = {v: mean_sem(values[v]) for v in rivals}
         compared = {v: o for v, o in others.items() if o[2] > 0}
         names = " and ".join(f"{label(v)}'s" for v in rivals)
         claim = f"Phase {phase}: ReMASTER's final success (last 1,000 episodes) at or above {names}"
@@ -747,7 +750,7 @@ def claims_rows(report: PaperResults) -> list[list[str]]:
         missing = [label(v) for v in others if v not in compared]
         result = "; ".join([f"ReMASTER {_fmt(*ours)}"] + [f"{label(v)} {_fmt(*o)}" for v, o in compared.items()])
         met = all(ours[0] >= o[0] for o in compared.values())
-        tests = [rank_test(finals("remaster", phase), finals(v, phase)) for v in compared]
+        tests = [rank_test(values["remaster"], values[v]) for v in compared]
         note = f" (partial: no {' or '.join(missing)} run yet)" if missing else ""
         n = min([ours[2]] + [o[2] for o in compared.values()])
         target_rows.append([claim, f"ReMASTER above ({figure})", result, difference_verdict(met, n, tests) + note])
