@@ -11,6 +11,10 @@
 # pruner, 4 evaluations of 5 deterministic episodes per trial. --seed 100 seeds the sampler and the
 # trials' global RNG (the zoo does not seed the model itself): it is not one of the benchmark's
 # evaluation seeds (0-2). The zoo writes its report CSV next to the logs when the study is done.
+#
+# benchmarks/enqueue_trial.py puts known configurations at the front of the study (a warm start).
+# Stop it with kill -INT: Optuna then marks the trial in progress FAIL. A trial killed otherwise stays
+# RUNNING in the study and counts toward MAX_TRIALS (optuna.Study.tell(n, state=FAIL) releases it).
 set -euo pipefail
 env_id=${1:?ENV_ID}
 steps=${2:?steps per trial}

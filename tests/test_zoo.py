@@ -1,5 +1,6 @@
 """ReMASTER in rl_zoo3 (sb3_remaster.zoo) and the noise schedules in env steps or of the progress (issue 15)."""
 
+import importlib.util
 import math
 import os
 import subprocess
@@ -18,6 +19,20 @@ from sb3_remaster import ReMASTER
 SMALL = dict(learning_starts=10_000, buffer_size=2000, sequence_length=8, batch_size=4)
 TINY_CORE = dict(level_sizes=(8, 4))
 REPO = Path(__file__).resolve().parents[1]
+# The untuned ReMASTER defaults in the sampler's terms (noise e-folding in env steps)
+WARM_START = {
+    "action_noise_floor": 0.1, "learning_rate": 3e-4, "actor_learning_rate": 1e-4, "sequence_length": 25,
+    "batch_size": 16, "rho_max": 16.0, "train_freq": 2, "discount_k": 0.16, "action_noise_scale": 0.75,
+    "noise_efold_steps": 250_000.0, "timescales": "2,8", "noise_std": 0.2,
+}  # fmt: skip
+
+
+def load_script(name):
+    """A script of benchmarks/ as a module."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def small_model(env="Pendulum-v1", **kwargs):
@@ -287,6 +302,10 @@ def test_tuning_script_runs_the_zoos_optuna_resumably(tmp_path):
         "bash", str(REPO / "benchmarks" / "tune_pomdp.sh"), "PendulumNoVel-v1", "400", "1",
         "-params", "learning_starts:100", "buffer_size:1000",
     ]  # fmt: skip
+    # A warm start (benchmarks/enqueue_trial.py) is the study's first trial
+    enqueue_trial = load_script("enqueue_trial")
+    first = {**WARM_START, "timescales": "2,16"}
+    enqueue_trial.enqueue("PendulumNoVel-v1", None, [f"{k}={v}" for k, v in first.items()], tmp_path)
     for total in ("1", "2"):
         command[4] = total
         result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=300)
@@ -296,4 +315,37 @@ def test_tuning_script_runs_the_zoos_optuna_resumably(tmp_path):
     )
     complete = [trial for trial in study.trials if trial.state == optuna.trial.TrialState.COMPLETE]
     assert len(complete) == 2 and all(np.isfinite(trial.value) for trial in complete)
-    assert {"timescales", "noise_std", "noise_efold_steps"} <= set(complete[0].params)
+    assert complete[0].params == first and complete[1].params != first
+    assert {"timescales", "noise_std", "noise_efold_steps"} <= set(complete[1].params)
+
+
+def test_enqueue_trial_checks_every_parameter_against_the_search_space(tmp_path):
+    optuna = pytest.importorskip("optuna")
+    enqueue_trial = load_script("enqueue_trial")
+    space = enqueue_trial.search_space()
+    assignments = [f"{name}={value}" for name, value in WARM_START.items()]
+    params = enqueue_trial.trial_params(space, {}, assignments)
+    assert params["rho_max"] == 16.0 and params["sequence_length"] == 25 and params["timescales"] == "2,8"
+    # Starting from another trial's values, with one changed
+    assert enqueue_trial.trial_params(space, params, ["discount_k=0.04"]) == {**params, "discount_k": 0.04}
+    bad = {
+        "rho_max=3": r"rho_max must be one of \[2.0, 4.0, 16.0, 64.0\], got '3'",
+        "timescales=3,9": "timescales must be one of",
+        "discount_k=0.5": r"discount_k must be a number in \[0.02, 0.32\]",
+        "discount_k=much": "discount_k must be a number",
+        "gamma=0.99": "'gamma' is not a parameter of the sampler",
+        "rho_max": "--set takes NAME=VALUE",
+    }
+    for assignment, match in bad.items():
+        with pytest.raises(ValueError, match=match):
+            enqueue_trial.trial_params(space, params, [assignment])
+    with pytest.raises(ValueError, match=r"missing \['action_noise_floor'"):
+        enqueue_trial.trial_params(space, {}, assignments[1:])
+    with pytest.raises(FileNotFoundError, match="no study of PendulumNoVel-v1"):
+        enqueue_trial.enqueue("X-v0", "PendulumNoVel-v1", [], tmp_path)
+    # Twice the same trial is enqueued once
+    for _ in range(2):
+        enqueue_trial.enqueue("PendulumNoVel-v1", None, assignments, tmp_path)
+    study = enqueue_trial.study_of("PendulumNoVel-v1", tmp_path, create=False)
+    waiting = study.get_trials(states=[optuna.trial.TrialState.WAITING])
+    assert len(study.trials) == 1 and waiting[0].system_attrs["fixed_params"] == params
