@@ -36,7 +36,6 @@ TUNING_DIR = Path("benchmarks/results/tuning")  # relative to REPO, as in tune_p
 
 def search_space() -> dict[str, BaseDistribution]:
     """The distributions of ``sample_remaster_params``, by parameter name (from one throwaway trial)."""
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
     trial = optuna.create_study().ask()
     sample_remaster_params(trial, n_actions=1, n_envs=1, additional_args={})
     return dict(trial.distributions)
@@ -111,6 +110,7 @@ def main() -> None:
     parser.add_argument("--best-of", metavar="ENV", help="start from the best finished trial of ENV's study")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="set one parameter")
     args = parser.parse_args()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)  # not the throwaway study's creation
     tuning_dir = REPO / os.environ.get("TUNING_DIR", TUNING_DIR)  # an absolute $TUNING_DIR stays as it is
     params = enqueue(args.env_id, args.best_of, args.set, tuning_dir)
     print(f"enqueued in remaster_{args.env_id}: {params}")
