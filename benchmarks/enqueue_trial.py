@@ -9,13 +9,14 @@ little better than random search; a warm start from what worked on another task 
 one of its parameters, each checked against its search space::
 
     python benchmarks/enqueue_trial.py LunarLanderContinuousNoVel-v3 --best-of PendulumNoVel-v1 --set discount_k=0.02
-    python benchmarks/enqueue_trial.py LunarLanderContinuousNoVel-v3 --set learning_rate=3e-4 ... noise_std=0.2
+    python benchmarks/enqueue_trial.py LunarLanderContinuousNoVel-v3 --set learning_rate=3e-4 ... --set noise_std=0.2
 
 ``--best-of ENV`` starts from the best finished trial of that env's study, ``--set NAME=VALUE``
 (repeatable) sets or overrides single parameters. The study is the one ``tune_pomdp.sh`` uses
 (``remaster_<ENV>`` in ``$TUNING_DIR/remaster_<ENV>.db``, default ``benchmarks/results/tuning``, relative
 to the repository's root),
-created if it does not exist yet. Enqueuing the same parameters twice adds nothing.
+created if it does not exist yet. Parameters that the study has already queued, run or finished are
+not enqueued again (those of a failed trial are).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from typing import Any
 
 import optuna
 from optuna.distributions import BaseDistribution, CategoricalDistribution, FloatDistribution, IntDistribution
+from optuna.trial import FrozenTrial, TrialState
 
 from sb3_remaster.zoo import sample_remaster_params
 
@@ -50,8 +52,11 @@ def parse_value(name: str, text: str, distribution: BaseDistribution) -> Any:
         raise ValueError(f"{name} must be one of {list(distribution.choices)}, got {text!r}")
     if isinstance(distribution, (FloatDistribution, IntDistribution)):
         value = _number(text)
+        if isinstance(distribution, IntDistribution) and value is not None and value != int(value):
+            value = None  # an integer parameter takes no fraction
         if value is None or not distribution.low <= value <= distribution.high:
-            raise ValueError(f"{name} must be a number in [{distribution.low}, {distribution.high}], got {text!r}")
+            kind = "an integer" if isinstance(distribution, IntDistribution) else "a number"
+            raise ValueError(f"{name} must be {kind} in [{distribution.low}, {distribution.high}], got {text!r}")
         return int(value) if isinstance(distribution, IntDistribution) else float(value)
     raise TypeError(f"{name}: unsupported distribution {distribution!r}")  # pragma: no cover
 
@@ -78,9 +83,8 @@ def trial_params(space: dict[str, BaseDistribution], base: dict[str, Any], assig
     missing = sorted(set(space) - set(params))
     if unknown or missing:
         raise ValueError(f"the trial must set exactly the sampler's parameters: missing {missing}, unknown {unknown}")
-    for name, value in params.items():  # base values (another study's) are checked too
-        parse_value(name, str(value), space[name])
-    return params
+    # base values (another study's) are checked too, and every value is the sampler's own (16 -> 16.0)
+    return {name: parse_value(name, str(value), space[name]) for name, value in params.items()}
 
 
 def study_of(env_id: str, tuning_dir: Path, create: bool) -> optuna.Study:
@@ -94,14 +98,32 @@ def study_of(env_id: str, tuning_dir: Path, create: bool) -> optuna.Study:
     return optuna.load_study(storage=storage, study_name=name)
 
 
-def enqueue(env_id: str, best_of: str | None, assignments: list[str], tuning_dir: Path) -> dict[str, Any]:
-    """Enqueue one trial in ``env_id``'s study and return its parameters."""
+#: Trials that make a new one with the same parameters redundant. A failed trial (e.g. one stopped with
+#: kill -INT) does not: its configuration can be queued again (Optuna's skip_if_exists would refuse it).
+LIVE_STATES = (TrialState.WAITING, TrialState.RUNNING, TrialState.COMPLETE, TrialState.PRUNED)
+
+
+def enqueue(
+    env_id: str, best_of: str | None, assignments: list[str], tuning_dir: Path
+) -> tuple[dict[str, Any], FrozenTrial | None]:
+    """Enqueue one trial in ``env_id``'s study. Returns its parameters and, where the study already
+    has a live trial (:data:`LIVE_STATES`) with them, that trial (then nothing is enqueued)."""
     space = search_space()
-    base = study_of(best_of, tuning_dir, create=False).best_trial.params if best_of else {}
+    base: dict[str, Any] = {}
+    if best_of:
+        finished = study_of(best_of, tuning_dir, create=False).get_trials(states=[TrialState.COMPLETE])
+        if not finished:
+            raise ValueError(f"--best-of: the study of {best_of} has no finished trial yet")
+        base = max(finished, key=lambda trial: trial.value).params
     params = trial_params(space, base, assignments)
     tuning_dir.mkdir(parents=True, exist_ok=True)
-    study_of(env_id, tuning_dir, create=True).enqueue_trial(params, skip_if_exists=True)
-    return params
+    study = study_of(env_id, tuning_dir, create=True)
+    for trial in study.get_trials(states=LIVE_STATES):
+        # a waiting trial keeps its parameters as Optuna's "fixed_params" until it runs
+        if (trial.params or trial.system_attrs.get("fixed_params")) == params:
+            return params, trial
+    study.enqueue_trial(params)
+    return params, None
 
 
 def main() -> None:
@@ -111,9 +133,16 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="set one parameter")
     args = parser.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # not the throwaway study's creation
-    tuning_dir = REPO / os.environ.get("TUNING_DIR", TUNING_DIR)  # an absolute $TUNING_DIR stays as it is
-    params = enqueue(args.env_id, args.best_of, args.set, tuning_dir)
-    print(f"enqueued in remaster_{args.env_id}: {params}")
+    # As in tune_pomdp.sh: unset or empty means the default; an absolute $TUNING_DIR stays as it is
+    tuning_dir = REPO / (os.environ.get("TUNING_DIR") or TUNING_DIR)
+    try:
+        params, existing = enqueue(args.env_id, args.best_of, args.set, tuning_dir)
+    except (ValueError, FileNotFoundError) as error:
+        parser.error(str(error))
+    if existing is None:
+        print(f"enqueued in remaster_{args.env_id}: {params}")
+    else:
+        print(f"not enqueued: remaster_{args.env_id} has it already (trial {existing.number}, {existing.state.name})")
 
 
 if __name__ == "__main__":

@@ -13,8 +13,10 @@
 # evaluation seeds (0-2). The zoo writes its report CSV next to the logs when the study is done.
 #
 # benchmarks/enqueue_trial.py puts known configurations at the front of the study (a warm start).
-# Stop it with kill -INT: Optuna then marks the trial in progress FAIL. A trial killed otherwise stays
-# RUNNING in the study and counts toward MAX_TRIALS (optuna.Study.tell(n, state=FAIL) releases it).
+# Stop a tuning run with kill -INT PID: Optuna then marks the trial in progress FAIL (its parameters
+# can be enqueued again). A trial killed otherwise stays RUNNING in the study and counts toward
+# MAX_TRIALS (optuna.Study.tell(n, state=FAIL) releases it). A second process on the same study
+# (two cores) needs another sampler seed, given last: ... TRIALS --seed 101.
 set -euo pipefail
 env_id=${1:?ENV_ID}
 steps=${2:?steps per trial}

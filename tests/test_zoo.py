@@ -343,9 +343,46 @@ def test_enqueue_trial_checks_every_parameter_against_the_search_space(tmp_path)
         enqueue_trial.trial_params(space, {}, assignments[1:])
     with pytest.raises(FileNotFoundError, match="no study of PendulumNoVel-v1"):
         enqueue_trial.enqueue("X-v0", "PendulumNoVel-v1", [], tmp_path)
-    # Twice the same trial is enqueued once
-    for _ in range(2):
-        enqueue_trial.enqueue("PendulumNoVel-v1", None, assignments, tmp_path)
+    assert enqueue_trial.trial_params(space, {**params, "rho_max": 16}, [])["rho_max"] == 16.0  # the choice's type
+    with pytest.raises(ValueError, match="action_noise_floor must be one of"):  # base values are checked too
+        enqueue_trial.trial_params(space, {**params, "action_noise_floor": 0.3}, [])
+    # Twice the same trial is enqueued once; a maximising study, as the zoo's
+    assert enqueue_trial.enqueue("PendulumNoVel-v1", None, assignments, tmp_path) == (params, None)
+    again, existing = enqueue_trial.enqueue("PendulumNoVel-v1", None, assignments, tmp_path)
     study = enqueue_trial.study_of("PendulumNoVel-v1", tmp_path, create=False)
-    waiting = study.get_trials(states=[optuna.trial.TrialState.WAITING])
-    assert len(study.trials) == 1 and waiting[0].system_attrs["fixed_params"] == params
+    assert study.direction == optuna.study.StudyDirection.MAXIMIZE
+    assert len(study.trials) == 1 and existing.number == 0 and existing.system_attrs["fixed_params"] == params
+    # Run and finished, it still is not enqueued again; failed (e.g. stopped with kill -INT), it is
+    from sb3_remaster.zoo import sample_remaster_params
+
+    def run_next(**outcome):  # the zoo's objective: the sampler takes the queued values, then the result
+        trial = study.ask()
+        sample_remaster_params(trial, n_actions=1, n_envs=1, additional_args={})
+        study.tell(trial, **outcome)
+
+    run_next(values=1.0)
+    assert enqueue_trial.enqueue("PendulumNoVel-v1", None, assignments, tmp_path)[1].number == 0
+    changed = [*assignments, "discount_k=0.04"]
+    enqueue_trial.enqueue("PendulumNoVel-v1", None, changed, tmp_path)
+    run_next(state=optuna.trial.TrialState.FAIL)  # trial 1
+    assert enqueue_trial.enqueue("PendulumNoVel-v1", None, changed, tmp_path)[1] is None
+    run_next(values=5.0)  # trial 2, with trial 1's parameters: the best
+    # --best-of: the best finished trial of another study, with a change
+    enqueue_trial.study_of("Empty-v0", tmp_path, create=True)
+    with pytest.raises(ValueError, match="the study of Empty-v0 has no finished trial"):
+        enqueue_trial.enqueue("X-v0", "Empty-v0", [], tmp_path)
+    moved, _ = enqueue_trial.enqueue("X-v0", "PendulumNoVel-v1", ["noise_std=0.0"], tmp_path)
+    assert moved == {**params, "discount_k": 0.04, "noise_std": 0.0}
+
+
+def test_enqueue_trial_command(tmp_path):
+    pytest.importorskip("optuna")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "TUNING_DIR": str(tmp_path)}
+    command = [sys.executable, str(REPO / "benchmarks" / "enqueue_trial.py"), "PendulumNoVel-v1"]
+    command += [f"--set={name}={value}" for name, value in WARM_START.items()]
+    for expected in ("enqueued in remaster_PendulumNoVel-v1", "not enqueued: remaster_PendulumNoVel-v1 has it already"):
+        result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0 and result.stdout.startswith(expected), result.stdout + result.stderr
+    assert (tmp_path / "remaster_PendulumNoVel-v1.db").is_file()
+    result = subprocess.run([*command, "--set", "rho_max=3"], check=False, env=env, capture_output=True, text=True)
+    assert result.returncode == 2 and "error: rho_max must be one of [2.0, 4.0, 16.0, 64.0]" in result.stderr
