@@ -71,30 +71,31 @@ def _number(text: str) -> float | None:
 def trial_params(space: dict[str, BaseDistribution], base: dict[str, Any], assignments: list[str]) -> dict[str, Any]:
     """``base`` with the ``NAME=VALUE`` ``assignments`` applied, checked to give every parameter of
     ``space`` a value inside it and nothing else."""
-    params = dict(base)
+    texts = {name: str(value) for name, value in base.items()}
     for assignment in assignments:
         name, sep, text = assignment.partition("=")
         if not sep:
             raise ValueError(f"--set takes NAME=VALUE, got {assignment!r}")
         if name not in space:
             raise ValueError(f"--set: {name!r} is not a parameter of the sampler; allowed: {sorted(space)}")
-        params[name] = parse_value(name, text, space[name])
-    unknown = sorted(set(params) - set(space))
-    missing = sorted(set(space) - set(params))
+        texts[name] = text
+    unknown = sorted(set(texts) - set(space))
+    missing = sorted(set(space) - set(texts))
     if unknown or missing:
         raise ValueError(f"the trial must set exactly the sampler's parameters: missing {missing}, unknown {unknown}")
     # base values (another study's) are checked too, and every value is the sampler's own (16 -> 16.0)
-    return {name: parse_value(name, str(value), space[name]) for name, value in params.items()}
+    return {name: parse_value(name, text, space[name]) for name, text in texts.items()}
 
 
 def study_of(env_id: str, tuning_dir: Path, create: bool) -> optuna.Study:
     """The study ``tune_pomdp.sh`` uses for ``env_id`` (created, maximising, when ``create``)."""
     name = f"remaster_{env_id}"
-    storage = f"sqlite:///{tuning_dir / f'{name}.db'}"
+    path = tuning_dir / f"{name}.db"
+    storage = f"sqlite:///{path}"
     if create:
         return optuna.create_study(storage=storage, study_name=name, direction="maximize", load_if_exists=True)
-    if not (tuning_dir / f"{name}.db").is_file():
-        raise FileNotFoundError(f"--best-of: no study of {env_id} at {tuning_dir / f'{name}.db'}")
+    if not path.is_file():
+        raise FileNotFoundError(f"--best-of: no study of {env_id} at {path}")
     return optuna.load_study(storage=storage, study_name=name)
 
 

@@ -2,7 +2,6 @@
 and tables are tested in test_reporting.py."""
 
 import csv
-import importlib.util
 import math
 from pathlib import Path
 
@@ -18,11 +17,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def paper_results():
-    spec = importlib.util.spec_from_file_location("paper_results", REPO / "examples" / "paper_results.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def paper_results(load_script):
+    return load_script("examples/paper_results.py")
 
 
 def test_the_page_is_generated_from_runs(tmp_path, paper_results):

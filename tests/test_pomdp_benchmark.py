@@ -1,8 +1,6 @@
 """benchmarks/pomdp.py (issue 15): its CSV, and a killed run going on from its last evaluation."""
 
 import csv
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
@@ -25,11 +23,8 @@ class Killed(Exception):
 
 
 @pytest.fixture
-def pomdp(monkeypatch):
-    spec = importlib.util.spec_from_file_location("pomdp_benchmark", REPO / "benchmarks" / "pomdp.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclasses look their module up
-    spec.loader.exec_module(module)
+def pomdp(monkeypatch, load_script):
+    module = load_script("benchmarks/pomdp.py")
     monkeypatch.setitem(module.BUDGETS, ENV, BUDGET)
     for label, params in TINY_ALGOS.items():
         algo = module.ALGOS[label]

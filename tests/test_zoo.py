@@ -1,6 +1,5 @@
 """ReMASTER in rl_zoo3 (sb3_remaster.zoo) and the noise schedules in env steps or of the progress (issue 15)."""
 
-import importlib.util
 import math
 import os
 import subprocess
@@ -25,14 +24,6 @@ WARM_START = {
     "batch_size": 16, "rho_max": 16.0, "train_freq": 2, "discount_k": 0.16, "action_noise_scale": 0.75,
     "noise_efold_steps": 250_000.0, "timescales": "2,8", "noise_std": 0.2,
 }  # fmt: skip
-
-
-def load_script(name):
-    """A script of benchmarks/ as a module."""
-    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def small_model(env="Pendulum-v1", **kwargs):
@@ -293,7 +284,7 @@ def test_zoo_train_and_enjoy(tmp_path):
     assert "Episode Length 200" in result.stdout
 
 
-def test_tuning_script_runs_the_zoos_optuna_resumably(tmp_path):
+def test_tuning_script_runs_the_zoos_optuna_resumably(tmp_path, load_script):
     """benchmarks/tune_pomdp.sh: the zoo's -optimize with ReMASTER's sampler, into an SQLite study
     that a second call goes on with up to the total number of trials."""
     optuna = pytest.importorskip("optuna")
@@ -303,7 +294,7 @@ def test_tuning_script_runs_the_zoos_optuna_resumably(tmp_path):
         "-params", "learning_starts:100", "buffer_size:1000",
     ]  # fmt: skip
     # A warm start (benchmarks/enqueue_trial.py) is the study's first trial
-    enqueue_trial = load_script("enqueue_trial")
+    enqueue_trial = load_script("benchmarks/enqueue_trial.py")
     first = {**WARM_START, "timescales": "2,16"}
     enqueue_trial.enqueue("PendulumNoVel-v1", None, [f"{k}={v}" for k, v in first.items()], tmp_path)
     for total in ("1", "2"):
@@ -319,9 +310,9 @@ def test_tuning_script_runs_the_zoos_optuna_resumably(tmp_path):
     assert {"timescales", "noise_std", "noise_efold_steps"} <= set(complete[1].params)
 
 
-def test_enqueue_trial_checks_every_parameter_against_the_search_space(tmp_path):
+def test_enqueue_trial_checks_every_parameter_against_the_search_space(tmp_path, load_script):
     optuna = pytest.importorskip("optuna")
-    enqueue_trial = load_script("enqueue_trial")
+    enqueue_trial = load_script("benchmarks/enqueue_trial.py")
     space = enqueue_trial.search_space()
     assignments = [f"{name}={value}" for name, value in WARM_START.items()]
     params = enqueue_trial.trial_params(space, {}, assignments)
