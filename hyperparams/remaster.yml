@@ -3,7 +3,7 @@
 # (or pass this file to the zoo with --conf-file). Keys are ReMASTER's constructor arguments plus
 # the zoo's own (n_timesteps, n_envs, normalize, env_wrapper, policy_kwargs as a string, ...).
 #
-# Only PendulumNoVel-v1 is tuned; the other entries are starting points. Everything not given is
+# PendulumNoVel-v1 and LunarLanderContinuousNoVel-v3 are tuned; the other entries are starting points. Everything not given is
 # the paper's setting (critic/actor learning rates 3e-4/1e-4, 16 windows of 25 steps, an update every 2 steps, K = 0.16, rho_max 16,
 # OU noise 0.75 above a 0.1 floor, neuronal noise std 0.2, MTSRNN levels (100, 50) with tau (2, 8)).
 # The paper's noise schedules decay per episode at 1/3000, right for its 12,000-episode runs and
@@ -59,16 +59,31 @@ MountainCarContinuousNoVel-v0:
   action_noise_decay: !!float 1.3e-5
   neuronal_noise_decay: !!float 1.3e-5
 
-# Box2D (pip install "gymnasium[box2d]"), up to 1000 steps per episode, velocities masked. Not
-# tuned. K = 0.02 gives the low level gamma 0.99 (tau 2), the gamma of the zoo's tuned SAC
-# entry for LunarLanderContinuous-v3 (TD3: 0.98), and the high level 0.9975 (tau 8); the paper's K = 0.16
-# (gamma 0.92) would look ~12 steps ahead of a landing that takes a few hundred.
+# Box2D (pip install "gymnasium[box2d]"), up to 1000 steps per episode, velocities masked.
+# TUNED for the MTSRNN: the best of 9 finished trials of the zoo's Optuna at 200k steps (trial 0,
+# -13.6; the next best -97.0), with the study warm-started by benchmarks/enqueue_trial.py:
+#   benchmarks/enqueue_trial.py LunarLanderContinuousNoVel-v3 --best-of PendulumNoVel-v1 --set discount_k=0.02
+#   OMP_NUM_THREADS=1 benchmarks/tune_pomdp.sh LunarLanderContinuousNoVel-v3 200000 10
+# (study: benchmarks/results/tuning/remaster_LunarLanderContinuousNoVel-v3.db). So it is
+# PendulumNoVel-v1's tuned entry with K = 0.02: gamma 0.99 for the low level (tau 2, the gamma of
+# the zoo's tuned SAC entry for LunarLanderContinuous-v3) and 0.995 for the high one (tau 4); the
+# paper's K = 0.16 (gamma 0.92) would look ~12 steps ahead of a landing that takes a few hundred.
+# The untuned entry (the paper's structure with K = 0.02) scored -181.5 in the same study.
 LunarLanderContinuousNoVel-v3:
   normalize: true
   n_timesteps: !!float 1e6
   policy: 'MtsrnnPolicy'
   buffer_size: 500000
+  learning_rate: !!float 3.6957993604177136e-4
+  actor_learning_rate: !!float 9.094941216081253e-5
+  sequence_length: 50
+  batch_size: 8
+  rho_max: 2.0
+  train_freq: 1
   discount_k: 0.02
+  action_noise_scale: 0.8527062626041171
+  action_noise_floor: 0.2
   noise_schedule_unit: step
-  action_noise_decay: !!float 4e-6
-  neuronal_noise_decay: !!float 4e-6
+  action_noise_decay: !!float 6.305277534515236e-6
+  neuronal_noise_decay: !!float 6.305277534515236e-6
+  policy_kwargs: "dict(timescales=(2.0, 4.0), noise_std=0.0)"

@@ -243,6 +243,44 @@ def test_sampler_gives_valid_remaster_arguments():
         convert_remaster_params({"timescales": "3,9"})
 
 
+def hyperparams_entries():
+    yaml = pytest.importorskip("yaml")
+    return yaml.safe_load((REPO / "hyperparams" / "remaster.yml").read_text())
+
+
+# Keys of hyperparams/remaster.yml that rl_zoo3 consumes itself; the rest go to ReMASTER
+ZOO_KEYS = {"n_timesteps", "normalize", "n_envs", "policy", "policy_kwargs"}
+
+
+@pytest.mark.parametrize("env_id", list(hyperparams_entries()))
+def test_every_hyperparams_entry_builds_a_remaster_model(env_id):
+    entry = hyperparams_entries()[env_id]
+    assert set(entry) >= {"n_timesteps", "policy", "noise_schedule_unit"}, env_id
+    core = eval(entry.get("policy_kwargs", "dict()"))  # the zoo evaluates this string the same way
+    arguments = {key: value for key, value in entry.items() if key not in ZOO_KEYS}
+    arguments["buffer_size"] = 100
+    model = ReMASTER(entry["policy"], "Pendulum-v1", policy_kwargs={**TINY_CORE, **core}, **arguments)
+    assert model.train_freq.frequency == arguments.pop("train_freq", 2)
+    for key, value in arguments.items():
+        if key != "noise_schedule_unit":
+            assert getattr(model, key) == value, key
+
+
+@pytest.mark.parametrize("env_id", ["PendulumNoVel-v1", "LunarLanderContinuousNoVel-v3"])
+def test_tuned_entries_are_their_studys_best_trial(env_id):
+    """The entries that say TUNED hold their committed study's best trial, as --trial-id would load it."""
+    optuna = pytest.importorskip("optuna")
+    from sb3_remaster.zoo import convert_remaster_params
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = f"sqlite:///{REPO / 'benchmarks' / 'results' / 'tuning' / f'remaster_{env_id}.db'}"
+    study = optuna.load_study(study_name=f"remaster_{env_id}", storage=storage)
+    tuned = convert_remaster_params(study.best_trial.params)
+    entry = hyperparams_entries()[env_id]
+    assert eval(entry["policy_kwargs"]) == tuned.pop("policy_kwargs")
+    assert {key: entry[key] for key in tuned} == tuned
+
+
 def test_zoo_train_and_enjoy(tmp_path):
     pytest.importorskip("rl_zoo3")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
