@@ -536,25 +536,49 @@ def plot(csv_path: Path, png_path: Path, budgets: dict[str, int] = BUDGETS) -> N
 ZOO_RECURRENTPPO = {"PendulumNoVel-v1": "-217.9 ± 140.1", "MountainCarContinuousNoVel-v0": "91.5 ± 1.8"}
 
 
+#: The evaluations after this fraction of the budget make a run's late mean (the last 5 of 20)
+LATE_FRACTION = 0.75
+
+
 def final_rows(
     rows: list[dict[str, str]], budgets: dict[str, int] = BUDGETS
 ) -> dict[tuple[str, str], dict[int, dict[str, float]]]:
-    """(env, algo) -> seed -> the finished run's last evaluation (``mean_return``, ``wall_minutes``)."""
+    """(env, algo) -> seed -> the finished run's last evaluation (``mean_return``, ``wall_minutes``)
+    and ``late_return``, the mean of its evaluations after ``LATE_FRACTION`` of the budget: a
+    steadier read than one evaluation of a few episodes."""
     finals: dict[tuple[str, str], dict[int, dict[str, float]]] = {}
+    late: dict[tuple[str, str, int], list[float]] = {}
     for row in rows:
         env_id, algo, seed = run_key(row)
+        if env_id in budgets and int(row["timesteps"]) > LATE_FRACTION * budgets[env_id]:
+            late.setdefault((env_id, algo, seed), []).append(float(row["mean_return"]))
         if at_budget(row, budgets):
             finals.setdefault((env_id, algo), {})[seed] = {
                 "mean_return": float(row["mean_return"]), "wall_minutes": float(row["wall_minutes"])
             }  # fmt: skip
+    for (env_id, algo), runs in finals.items():
+        for seed, run in runs.items():
+            run["late_return"] = float(np.mean(late[(env_id, algo, seed)]))
     return finals
+
+
+def mean_and_sem(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.1f}"
+    return f"{np.mean(values):.1f} ± {np.std(values, ddof=1) / math.sqrt(len(values)):.1f}"
 
 
 def table(csv_path: Path, budgets: dict[str, int] = BUDGETS) -> str:
     """The README's tables: per env, each algorithm's final return (mean +- S.E.M. over its finished
     seeds, and every seed), its wall minutes per seed, Welch's t-test of ReMASTER and of its LSTM
-    core against RecurrentPPO, and the zoo's published RecurrentPPO number."""
+    core against RecurrentPPO, the same for the late mean (``final_rows``), and the zoo's published
+    RecurrentPPO number."""
     from scipy import stats
+
+    def welch(values: list[float], baseline: list[float]) -> str:
+        if len(values) > 1 and len(baseline) > 1:
+            return f"{stats.ttest_ind(values, baseline, equal_var=False).pvalue:.2f}"
+        return "-"
 
     finals = final_rows(read_rows(csv_path), budgets)
     lines = []
@@ -563,21 +587,24 @@ def table(csv_path: Path, budgets: dict[str, int] = BUDGETS) -> str:
         if not algos:
             continue
         lines += [f"| {env_id}, {budgets[env_id]:,} steps | mean ± S.E.M. | per seed | wall minutes per seed |"
-                  " Welch's p against RecurrentPPO |", "|---|---|---|---|---|"]  # fmt: skip
-        baseline = [run["mean_return"] for run in finals.get((env_id, "recurrentppo"), {}).values()]
+                  " Welch's p against RecurrentPPO | late mean ± S.E.M. (its Welch's p) |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
+        runs_of = {algo: [finals[(env_id, algo)][seed] for seed in sorted(finals[(env_id, algo)])] for algo in algos}
+        baseline = runs_of.get("recurrentppo", [])
         for algo in algos:
             seeds = sorted(finals[(env_id, algo)])
-            returns = [finals[(env_id, algo)][seed]["mean_return"] for seed in seeds]
-            sem = np.std(returns, ddof=1) / math.sqrt(len(returns)) if len(returns) > 1 else math.nan
-            mean = f"{np.mean(returns):.1f} ± {sem:.1f}" if len(returns) > 1 else f"{returns[0]:.1f}"
+            returns = [run["mean_return"] for run in runs_of[algo]]
+            lates = [run["late_return"] for run in runs_of[algo]]
             per_seed = ", ".join(f"{value:.1f} ({seed})" for seed, value in zip(seeds, returns))
-            walls = ", ".join(f"{finals[(env_id, algo)][seed]['wall_minutes']:.0f}" for seed in seeds)
-            welch = "-"
-            if algo != "recurrentppo" and len(returns) > 1 and len(baseline) > 1:
-                welch = f"{stats.ttest_ind(returns, baseline, equal_var=False).pvalue:.2f}"
-            lines.append(f"| {algo} | {mean} (n = {len(returns)}) | {per_seed} | {walls} | {welch} |")
+            walls = ", ".join(f"{run['wall_minutes']:.0f}" for run in runs_of[algo])
+            p_final, late = "-", mean_and_sem(lates)
+            if algo != "recurrentppo":
+                p_final = welch(returns, [run["mean_return"] for run in baseline])
+                late += f" ({welch(lates, [run['late_return'] for run in baseline])})"
+            lines.append(f"| {algo} | {mean_and_sem(returns)} (n = {len(returns)}) | {per_seed} | {walls} |"
+                         f" {p_final} | {late} |")  # fmt: skip
         if env_id in ZOO_RECURRENTPPO:
-            lines.append(f"| RecurrentPPO, the RL Zoo's `benchmark.md` | {ZOO_RECURRENTPPO[env_id]} (std) | | | |")
+            lines.append(f"| RecurrentPPO, the RL Zoo's `benchmark.md` | {ZOO_RECURRENTPPO[env_id]} (std) | | | | |")
         lines.append("")
     return "\n".join(lines)
 

@@ -149,17 +149,21 @@ def test_the_table_of_final_returns(pomdp, tmp_path):
     from scipy import stats
 
     finals = {"remaster": [-170.0, -180.0, -175.0], "recurrentppo": [-300.0, -200.0]}
+    # Evaluations at 0, at 3/4 of the budget (not late: the late mean takes those after it) and two late ones
     evaluations = [(algo, seed, steps, ret) for algo, returns in finals.items() for seed, value in enumerate(returns)
-                   for steps, ret in ((0, -1000.0), (BUDGET, value))]  # fmt: skip
+                   for steps, ret in ((0, -1000.0), (BUDGET * 3 // 4, -900.0), (BUDGET * 7 // 8, value + 10.0),
+                                      (BUDGET, value))]  # fmt: skip
     evaluations.append(("remaster-lstm", 0, BUDGET // 2, 0.0))  # unfinished: not in the table
     write_evaluations(pomdp, tmp_path / "pomdp.csv", evaluations)
     lines = pomdp.table(tmp_path / "pomdp.csv").splitlines()
     p = stats.ttest_ind(finals["remaster"], finals["recurrentppo"], equal_var=False).pvalue
     assert lines[0].startswith(f"| {ENV}, 800 steps |")
-    assert f"| remaster | -175.0 ± 2.9 (n = 3) | -170.0 (0), -180.0 (1), -175.0 (2) | 8, 8, 8 | {p:.2f} |" in lines
-    assert "| recurrentppo | -250.0 ± 50.0 (n = 2) | -300.0 (0), -200.0 (1) | 8, 8 | - |" in lines
+    # The late means are the finals + 5, so their Welch's p is the finals' one
+    assert (f"| remaster | -175.0 ± 2.9 (n = 3) | -170.0 (0), -180.0 (1), -175.0 (2) | 8, 8, 8 | {p:.2f} |"
+            f" -170.0 ± 2.9 ({p:.2f}) |") in lines  # fmt: skip
+    assert "| recurrentppo | -250.0 ± 50.0 (n = 2) | -300.0 (0), -200.0 (1) | 8, 8 | - | -245.0 ± 50.0 |" in lines
     assert not any("remaster-lstm" in line for line in lines)
-    assert "| RecurrentPPO, the RL Zoo's `benchmark.md` | -217.9 ± 140.1 (std) | | | |" in lines
+    assert "| RecurrentPPO, the RL Zoo's `benchmark.md` | -217.9 ± 140.1 (std) | | | | |" in lines
 
 
 def test_the_curves_leave_out_unfinished_runs(pomdp, tmp_path, capsys):
