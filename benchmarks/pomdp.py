@@ -536,33 +536,39 @@ def plot(csv_path: Path, png_path: Path, budgets: dict[str, int] = BUDGETS) -> N
 ZOO_RECURRENTPPO = {"PendulumNoVel-v1": "-217.9 ± 140.1", "MountainCarContinuousNoVel-v0": "91.5 ± 1.8"}
 
 
-#: The evaluations after this fraction of the budget make a run's late mean (the last 5 of 20)
-LATE_FRACTION = 0.75
+#: A run's late mean is over its last evaluations, this many (the last quarter of the default 20)
+LATE_EVALUATIONS = 5
 
 
 def final_rows(
     rows: list[dict[str, str]], budgets: dict[str, int] = BUDGETS
 ) -> dict[tuple[str, str], dict[int, dict[str, float]]]:
-    """(env, algo) -> seed -> the finished run's last evaluation (``mean_return``, ``wall_minutes``)
-    and ``late_return``, the mean of its evaluations after ``LATE_FRACTION`` of the budget: a
-    steadier read than one evaluation of a few episodes."""
+    """The finished runs' results.
+
+    :param rows: the benchmark CSV's rows (``read_rows``)
+    :param budgets: env steps per env; a run is finished when it has an evaluation at its budget
+    :return: (env, algo) -> seed -> ``mean_return`` and ``wall_minutes`` of the run's last
+        evaluation, and ``late_return``, the mean of its last ``LATE_EVALUATIONS`` evaluations: a
+        steadier read than one evaluation of a few episodes
+    """
     finals: dict[tuple[str, str], dict[int, dict[str, float]]] = {}
-    late: dict[tuple[str, str, int], list[float]] = {}
+    evaluations: dict[tuple[str, str, int], list[tuple[int, float]]] = {}
     for row in rows:
-        env_id, algo, seed = run_key(row)
-        if env_id in budgets and int(row["timesteps"]) > LATE_FRACTION * budgets[env_id]:
-            late.setdefault((env_id, algo, seed), []).append(float(row["mean_return"]))
+        evaluations.setdefault(run_key(row), []).append((int(row["timesteps"]), float(row["mean_return"])))
         if at_budget(row, budgets):
+            env_id, algo, seed = run_key(row)
             finals.setdefault((env_id, algo), {})[seed] = {
                 "mean_return": float(row["mean_return"]), "wall_minutes": float(row["wall_minutes"])
             }  # fmt: skip
     for (env_id, algo), runs in finals.items():
         for seed, run in runs.items():
-            run["late_return"] = float(np.mean(late[(env_id, algo, seed)]))
+            late = sorted(evaluations[(env_id, algo, seed)])[-LATE_EVALUATIONS:]
+            run["late_return"] = float(np.mean([mean_return for _, mean_return in late]))
     return finals
 
 
 def mean_and_sem(values: list[float]) -> str:
+    """``mean ± S.E.M.`` of ``values`` to one decimal (the value alone when there is one)."""
     if len(values) == 1:
         return f"{values[0]:.1f}"
     return f"{np.mean(values):.1f} ± {np.std(values, ddof=1) / math.sqrt(len(values)):.1f}"
@@ -572,10 +578,16 @@ def table(csv_path: Path, budgets: dict[str, int] = BUDGETS) -> str:
     """The README's tables: per env, each algorithm's final return (mean +- S.E.M. over its finished
     seeds, and every seed), its wall minutes per seed, Welch's t-test of ReMASTER and of its LSTM
     core against RecurrentPPO, the same for the late mean (``final_rows``), and the zoo's published
-    RecurrentPPO number."""
+    RecurrentPPO number.
+
+    :param csv_path: the benchmark CSV
+    :param budgets: env steps per env (a run is in the table once it reaches its budget)
+    :return: the markdown tables, one per env with a finished run
+    """
     from scipy import stats
 
     def welch(values: list[float], baseline: list[float]) -> str:
+        """Welch's t-test p of ``values`` against ``baseline``; "-" without two of each."""
         if len(values) > 1 and len(baseline) > 1:
             return f"{stats.ttest_ind(values, baseline, equal_var=False).pvalue:.2f}"
         return "-"
@@ -626,7 +638,9 @@ def main(argv: list[str] | None = None) -> None:
         "--log-folder", default=None, help="rl-zoo3's log folder (default: <out dir>/pomdp_logs)"
     )
     parser.add_argument("--plot", action="store_true", help="only draw the learning curves of --out")
-    parser.add_argument("--table", action="store_true", help="only print the final returns of --out (markdown)")
+    parser.add_argument(
+        "--table", action="store_true", help="only print the final returns and late means of --out (markdown)"
+    )
     parser.add_argument("--png", default=None, help="the figure (default: --out with .png)")
     options = parser.parse_args(argv)
     if not (options.timesteps_scale > 0 and options.n_evals >= 1 and options.eval_episodes >= 1):

@@ -3,12 +3,14 @@
 # (or pass this file to the zoo with --conf-file). Keys are ReMASTER's constructor arguments plus
 # the zoo's own (n_timesteps, n_envs, normalize, env_wrapper, policy_kwargs as a string, ...).
 #
-# PendulumNoVel-v1 and LunarLanderContinuousNoVel-v3 are tuned; the other entries are starting points. Everything not given is
-# the paper's setting (critic/actor learning rates 3e-4/1e-4, 16 windows of 25 steps, an update every 2 steps, K = 0.16, rho_max 16,
-# OU noise 0.75 above a 0.1 floor, neuronal noise std 0.2, MTSRNN levels (100, 50) with tau (2, 8)).
+# PendulumNoVel-v1 and LunarLanderContinuousNoVel-v3 are tuned; the other entries are starting
+# points. Everything not given is the paper's setting (critic/actor learning rates 3e-4/1e-4, 16
+# windows of 25 steps, an update every 2 steps, K = 0.16, rho_max 16, OU noise 0.75 above a 0.1
+# floor, neuronal noise std 0.2, MTSRNN levels (100, 50) with tau (2, 8)).
 # The paper's noise schedules decay per episode at 1/3000, right for its 12,000-episode runs and
-# too slow for a 100k-step gym task; here they decay per env step (noise_schedule_unit: step) with
-# an e-folding time of about a quarter of n_timesteps (action_noise_decay = 1 / e-folding steps).
+# too slow for a 100k-step gym task; here they decay per env step (noise_schedule_unit: step,
+# action_noise_decay = 1 / e-folding steps): the untuned entries with an e-folding time of about a
+# quarter of n_timesteps, the tuned ones with their study's.
 # Tune with: benchmarks/tune_pomdp.sh ENV_ID STEPS TRIALS (the zoo's -optimize, resumable).
 # The LSTM core: -params policy_kwargs:"dict(rnn_type='lstm')".
 
@@ -60,15 +62,23 @@ MountainCarContinuousNoVel-v0:
   neuronal_noise_decay: !!float 1.3e-5
 
 # Box2D (pip install "gymnasium[box2d]"), up to 1000 steps per episode, velocities masked.
-# TUNED for the MTSRNN: the best of 9 finished trials of the zoo's Optuna at 200k steps (trial 0,
-# -13.6; the next best -97.0), with the study warm-started by benchmarks/enqueue_trial.py:
-#   benchmarks/enqueue_trial.py LunarLanderContinuousNoVel-v3 --best-of PendulumNoVel-v1 --set discount_k=0.02
+# TUNED for the MTSRNN: the best of the zoo's Optuna at 200k steps per trial (trial 0, -13.6; the
+# next best -97.0). The study was warm-started with two trials, Pendulum's tuned trial with K = 0.02
+# and the untuned entry (the paper's settings with K = 0.02 and per-step decays of 4e-6, -181.5):
+#   python benchmarks/enqueue_trial.py LunarLanderContinuousNoVel-v3 --best-of PendulumNoVel-v1 --set discount_k=0.02
+#   python benchmarks/enqueue_trial.py LunarLanderContinuousNoVel-v3 --set learning_rate=3e-4 \
+#     --set actor_learning_rate=1e-4 --set sequence_length=25 --set batch_size=16 --set rho_max=16 \
+#     --set train_freq=2 --set discount_k=0.02 --set action_noise_scale=0.75 --set action_noise_floor=0.1 \
+#     --set noise_efold_steps=250000 --set timescales=2,8 --set noise_std=0.2
 #   OMP_NUM_THREADS=1 benchmarks/tune_pomdp.sh LunarLanderContinuousNoVel-v3 200000 10
-# (study: benchmarks/results/tuning/remaster_LunarLanderContinuousNoVel-v3.db). So it is
-# PendulumNoVel-v1's tuned entry with K = 0.02: gamma 0.99 for the low level (tau 2, the gamma of
-# the zoo's tuned SAC entry for LunarLanderContinuous-v3) and 0.995 for the high one (tau 4); the
-# paper's K = 0.16 (gamma 0.92) would look ~12 steps ahead of a landing that takes a few hundred.
-# The untuned entry (the paper's structure with K = 0.02) scored -181.5 in the same study.
+# (study: benchmarks/results/tuning/remaster_LunarLanderContinuousNoVel-v3.db). It stopped at 9 of
+# those 10 (7 finished, 2 pruned; 2 more were stopped with kill -INT, FAIL, which the zoo does not
+# count), so a rerun of the command adds a trial. So the entry is PendulumNoVel-v1's tuned one with
+# K = 0.02: gamma 0.99 for the low level (tau 2, the gamma of the zoo's tuned SAC entry for
+# LunarLanderContinuous-v3) and 0.995 for the high one (tau 4); the paper's K = 0.16 (gamma 0.92)
+# would look ~12 steps ahead of a landing that takes a few hundred. The decays are 1 / 158,597
+# steps (noise_efold_steps): the action noise amplitude, 0.85 exp(-steps / 158,597) + 0.2, is 0.4
+# at 230k steps and 0.25 at 450k.
 LunarLanderContinuousNoVel-v3:
   normalize: true
   n_timesteps: !!float 1e6

@@ -149,19 +149,24 @@ def test_the_table_of_final_returns(pomdp, tmp_path):
     from scipy import stats
 
     finals = {"remaster": [-170.0, -180.0, -175.0], "recurrentppo": [-300.0, -200.0]}
-    # Evaluations at 0, at 3/4 of the budget (not late: the late mean takes those after it) and two late ones
-    evaluations = [(algo, seed, steps, ret) for algo, returns in finals.items() for seed, value in enumerate(returns)
-                   for steps, ret in ((0, -1000.0), (BUDGET * 3 // 4, -900.0), (BUDGET * 7 // 8, value + 10.0),
-                                      (BUDGET, value))]  # fmt: skip
+    offsets = {"remaster": [10.0, 0.0, 20.0], "recurrentppo": [50.0, -50.0]}  # of the 4 late ones before the last
+    evaluations = []
+    for algo, returns in finals.items():
+        jitter = 16 if algo == "recurrentppo" else 0  # PPO evaluates at the end of a rollout, off the grid
+        for seed, (value, offset) in enumerate(zip(returns, offsets[algo])):
+            evaluations += [(algo, seed, steps + jitter, -1000.0) for steps in range(0, 400, 100)]
+            evaluations += [(algo, seed, steps + jitter, value + offset) for steps in range(400, BUDGET, 100)]
+            evaluations.append((algo, seed, BUDGET, value))
     evaluations.append(("remaster-lstm", 0, BUDGET // 2, 0.0))  # unfinished: not in the table
     write_evaluations(pomdp, tmp_path / "pomdp.csv", evaluations)
     lines = pomdp.table(tmp_path / "pomdp.csv").splitlines()
     p = stats.ttest_ind(finals["remaster"], finals["recurrentppo"], equal_var=False).pvalue
+    # The late means: the last 5 evaluations, the final and 4 at final + offset
+    late_p = stats.ttest_ind([-162.0, -180.0, -159.0], [-260.0, -240.0], equal_var=False).pvalue
     assert lines[0].startswith(f"| {ENV}, 800 steps |")
-    # The late means are the finals + 5, so their Welch's p is the finals' one
     assert (f"| remaster | -175.0 ± 2.9 (n = 3) | -170.0 (0), -180.0 (1), -175.0 (2) | 8, 8, 8 | {p:.2f} |"
-            f" -170.0 ± 2.9 ({p:.2f}) |") in lines  # fmt: skip
-    assert "| recurrentppo | -250.0 ± 50.0 (n = 2) | -300.0 (0), -200.0 (1) | 8, 8 | - | -245.0 ± 50.0 |" in lines
+            f" -167.0 ± 6.6 ({late_p:.2f}) |") in lines  # fmt: skip
+    assert "| recurrentppo | -250.0 ± 50.0 (n = 2) | -300.0 (0), -200.0 (1) | 8, 8 | - | -250.0 ± 10.0 |" in lines
     assert not any("remaster-lstm" in line for line in lines)
     assert "| RecurrentPPO, the RL Zoo's `benchmark.md` | -217.9 ± 140.1 (std) | | | | |" in lines
 

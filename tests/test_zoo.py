@@ -1,5 +1,6 @@
 """ReMASTER in rl_zoo3 (sb3_remaster.zoo) and the noise schedules in env steps or of the progress (issue 15)."""
 
+import inspect
 import math
 import os
 import subprocess
@@ -244,12 +245,15 @@ def test_sampler_gives_valid_remaster_arguments():
 
 
 def hyperparams_entries():
-    yaml = pytest.importorskip("yaml")
+    import yaml  # with rl_zoo3, in the test extra
+
     return yaml.safe_load((REPO / "hyperparams" / "remaster.yml").read_text())
 
 
-# Keys of hyperparams/remaster.yml that rl_zoo3 consumes itself; the rest go to ReMASTER
-ZOO_KEYS = {"n_timesteps", "normalize", "n_envs", "policy", "policy_kwargs"}
+# Keys of hyperparams/remaster.yml that rl_zoo3 takes out before it builds the model
+# (ExperimentManager._preprocess_hyperparams); policy and policy_kwargs go to the model
+ZOO_ONLY_KEYS = {"n_timesteps", "n_envs", "normalize", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback",
+                 "monitor_kwargs", "env_kwargs"}  # fmt: skip
 
 
 @pytest.mark.parametrize("env_id", list(hyperparams_entries()))
@@ -257,10 +261,11 @@ def test_every_hyperparams_entry_builds_a_remaster_model(env_id):
     entry = hyperparams_entries()[env_id]
     assert set(entry) >= {"n_timesteps", "policy", "noise_schedule_unit"}, env_id
     core = eval(entry.get("policy_kwargs", "dict()"))  # the zoo evaluates this string the same way
-    arguments = {key: value for key, value in entry.items() if key not in ZOO_KEYS}
+    arguments = {key: value for key, value in entry.items() if key not in ZOO_ONLY_KEYS | {"policy", "policy_kwargs"}}
     arguments["buffer_size"] = 100
     model = ReMASTER(entry["policy"], "Pendulum-v1", policy_kwargs={**TINY_CORE, **core}, **arguments)
-    assert model.train_freq.frequency == arguments.pop("train_freq", 2)
+    default_train_freq = inspect.signature(ReMASTER).parameters["train_freq"].default
+    assert model.train_freq.frequency == arguments.pop("train_freq", default_train_freq)
     for key, value in arguments.items():
         if key != "noise_schedule_unit":
             assert getattr(model, key) == value, key
@@ -273,8 +278,9 @@ def test_tuned_entries_are_their_studys_best_trial(env_id):
     from sb3_remaster.zoo import convert_remaster_params
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage = f"sqlite:///{REPO / 'benchmarks' / 'results' / 'tuning' / f'remaster_{env_id}.db'}"
-    study = optuna.load_study(study_name=f"remaster_{env_id}", storage=storage)
+    path = REPO / "benchmarks" / "results" / "tuning" / f"remaster_{env_id}.db"
+    assert path.is_file(), path  # load_study would create an empty one
+    study = optuna.load_study(study_name=f"remaster_{env_id}", storage=f"sqlite:///{path}")
     tuned = convert_remaster_params(study.best_trial.params)
     entry = hyperparams_entries()[env_id]
     assert eval(entry["policy_kwargs"]) == tuned.pop("policy_kwargs")
