@@ -366,7 +366,7 @@ def test_enqueue_trial_checks_every_parameter_against_the_search_space(tmp_path,
     bad = {
         "rho_max=3": r"rho_max must be one of \[2.0, 4.0, 16.0, 64.0\], got '3'",
         "timescales=3,9": "timescales must be one of",
-        "discount_k=0.5": r"discount_k must be a number in \[0.02, 0.32\]",
+        "discount_k=0.5": r"discount_k must be a number in \[0.002, 0.32\]",
         "discount_k=much": "discount_k must be a number",
         "gamma=0.99": "'gamma' is not a parameter of the sampler",
         "rho_max": "--set takes NAME=VALUE",

@@ -115,7 +115,9 @@ def sample_remaster_params(trial: Any, n_actions: int, n_envs: int, additional_a
         "batch_size": trial.suggest_categorical("batch_size", [8, 16, 32]),
         "rho_max": trial.suggest_categorical("rho_max", [2.0, 4.0, 16.0, 64.0]),
         "train_freq": trial.suggest_categorical("train_freq", [1, 2, 4, 8]),
-        "discount_k": trial.suggest_float("discount_k", 0.02, 0.32, log=True),
+        # K 0.002 gives the low level (tau 2) gamma 0.999, the zoo's ppo_lstm gamma for LunarLander;
+        # 0.32 is twice the paper's K (gamma 0.84)
+        "discount_k": trial.suggest_float("discount_k", 0.002, 0.32, log=True),
         "action_noise_scale": trial.suggest_float("action_noise_scale", 0.2, 1.0),
         "action_noise_floor": trial.suggest_categorical("action_noise_floor", [0.05, 0.1, 0.2]),
         "noise_efold_steps": trial.suggest_float("noise_efold_steps", 2e3, 5e5, log=True),
