@@ -554,9 +554,10 @@ def final_rows(
     finals: dict[tuple[str, str], dict[int, dict[str, float]]] = {}
     evaluations: dict[tuple[str, str, int], list[tuple[int, float]]] = {}
     for row in rows:
-        evaluations.setdefault(run_key(row), []).append((int(row["timesteps"]), float(row["mean_return"])))
+        key = run_key(row)
+        evaluations.setdefault(key, []).append((int(row["timesteps"]), float(row["mean_return"])))
         if at_budget(row, budgets):
-            env_id, algo, seed = run_key(row)
+            env_id, algo, seed = key
             finals.setdefault((env_id, algo), {})[seed] = {
                 "mean_return": float(row["mean_return"]), "wall_minutes": float(row["wall_minutes"])
             }  # fmt: skip
@@ -601,14 +602,14 @@ def table(csv_path: Path, budgets: dict[str, int] = BUDGETS) -> str:
         lines += [f"| {env_id}, {budgets[env_id]:,} steps | mean ± S.E.M. | per seed | wall minutes per seed |"
                   " Welch's p against RecurrentPPO | late mean ± S.E.M. (its Welch's p) |",
                   "|---|---|---|---|---|---|"]  # fmt: skip
-        runs_of = {algo: [finals[(env_id, algo)][seed] for seed in sorted(finals[(env_id, algo)])] for algo in algos}
-        baseline = runs_of.get("recurrentppo", [])
+        runs_of = {algo: dict(sorted(finals[(env_id, algo)].items())) for algo in algos}  # seed -> run
+        baseline = list(runs_of.get("recurrentppo", {}).values())
         for algo in algos:
-            seeds = sorted(finals[(env_id, algo)])
-            returns = [run["mean_return"] for run in runs_of[algo]]
-            lates = [run["late_return"] for run in runs_of[algo]]
-            per_seed = ", ".join(f"{value:.1f} ({seed})" for seed, value in zip(seeds, returns))
-            walls = ", ".join(f"{run['wall_minutes']:.0f}" for run in runs_of[algo])
+            runs = runs_of[algo]
+            returns = [run["mean_return"] for run in runs.values()]
+            lates = [run["late_return"] for run in runs.values()]
+            per_seed = ", ".join(f"{value:.1f} ({seed})" for seed, value in zip(runs, returns))
+            walls = ", ".join(f"{run['wall_minutes']:.0f}" for run in runs.values())
             p_final, late = "-", mean_and_sem(lates)
             if algo != "recurrentppo":
                 p_final = welch(returns, [run["mean_return"] for run in baseline])

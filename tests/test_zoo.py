@@ -272,15 +272,14 @@ def test_every_hyperparams_entry_builds_a_remaster_model(env_id):
 
 
 @pytest.mark.parametrize("env_id", ["PendulumNoVel-v1", "LunarLanderContinuousNoVel-v3"])
-def test_tuned_entries_are_their_studys_best_trial(env_id):
+def test_tuned_entries_are_their_studys_best_trial(env_id, load_script):
     """The entries that say TUNED hold their committed study's best trial, as --trial-id would load it."""
     optuna = pytest.importorskip("optuna")
     from sb3_remaster.zoo import convert_remaster_params
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    path = REPO / "benchmarks" / "results" / "tuning" / f"remaster_{env_id}.db"
-    assert path.is_file(), path  # load_study would create an empty one
-    study = optuna.load_study(study_name=f"remaster_{env_id}", storage=f"sqlite:///{path}")
+    enqueue_trial = load_script("benchmarks/enqueue_trial.py")  # it names the study tune_pomdp.sh writes
+    study = enqueue_trial.study_of(env_id, REPO / enqueue_trial.TUNING_DIR, create=False)  # no such file: raises
     tuned = convert_remaster_params(study.best_trial.params)
     entry = hyperparams_entries()[env_id]
     assert eval(entry["policy_kwargs"]) == tuned.pop("policy_kwargs")
