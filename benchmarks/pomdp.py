@@ -55,9 +55,9 @@ run another one holds, and the CSV is locked for every write.
     python benchmarks/pomdp.py --plot [--out CSV] [--png PATH]   # learning curves, mean +- S.E.M.
     python benchmarks/pomdp.py --table [--out CSV]               # the README's tables of final returns
 
-Costs on one CPU thread (measured on a shared 2-core machine; ReMASTER ~100-150 env steps/s with
-an update every 2 steps): about 15 min per ReMASTER seed on Pendulum, 45 min on MountainCar and
-2-3 h on LunarLander; RecurrentPPO is several times faster.
+Costs on one CPU thread, the ``wall_minutes`` of the committed runs (a shared 2-core machine, two to
+four runs at once): ReMASTER with the entries of ``hyperparams/remaster.yml`` 14-21 min per seed on
+Pendulum, 38-46 on MountainCar and 102-110 on LunarLander; RecurrentPPO 10-13, 52-68 and 21-41.
 """
 
 from __future__ import annotations
