@@ -28,8 +28,15 @@ appends one row to ``--out`` (default ``benchmarks/results/pomdp.csv``)::
 
 ``wall_minutes``: training wall-clock time since the run started, evaluations excluded (summed
 over the sessions of a resumed run). The zoo's logs (monitor files, config, final model and
-``VecNormalize`` statistics) go to ``--log-folder`` (default ``<out dir>/pomdp_logs``), in
-``<algo>/seed_<s>/``.
+``VecNormalize`` statistics) go to ``--log-folder`` (default ``<out dir>/<out name>_logs``, e.g.
+``benchmarks/results/pomdp_logs``), in ``<algo>/seed_<s>/``.
+
+A variant (an ablation, another hyperparameter) is run with ``--params``, in the zoo's ``-params``
+syntax, over every entry of the chosen ``--algos``; its rows keep the algorithm's label, so it needs
+its own ``--out`` (the default CSV holds the issue's three algorithms only)::
+
+    python benchmarks/pomdp.py --envs LunarLanderContinuousNoVel-v3 --algos remaster --seeds 0 1 \
+        --params discount_k:0.01 --out benchmarks/results/pomdp_discount_k_0.01.csv
 
 Resumable: a finished (env, algo, seed), one with a row at its budget, is skipped. After every
 evaluation, at the next rollout start (after that rollout's training: the buffer holds every step and
@@ -73,7 +80,7 @@ import shutil
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -251,13 +258,21 @@ def resume_model(model: Any, folder: Path, seed: int) -> Any:
     return resumed
 
 
-def run_settings(env_id: str, label: str, budget: int, n_evals: int) -> dict[str, Any]:
+def benchmarked_algo(label: str, params: dict[str, Any] | None = None) -> Algo:
+    """The algorithm ``label`` of ``ALGOS`` with ``params`` (``--params``) over its -params."""
+    algo = ALGOS[label]
+    return replace(algo, hyperparams={**algo.hyperparams, **(params or {})})
+
+
+def run_settings(
+    env_id: str, label: str, budget: int, n_evals: int, params: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """What a run is made with, which its checkpoint must match to be resumed: the budget, the
     evaluation interval (``budget / n_evals``) and the hyperparameters (the zoo file's entry for
-    the env and the -params)."""
+    the env and the -params, ``params`` included)."""
     import yaml
 
-    hyperparams, conf = zoo_hyperparams(ALGOS[label], env_id, quiet=True)
+    hyperparams, conf = zoo_hyperparams(benchmarked_algo(label, params), env_id, quiet=True)
     with open(conf) as file:
         entries = yaml.safe_load(file)
     entry = entries.get(env_id, entries.get("default", {}))
@@ -308,7 +323,7 @@ def run_one(
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import sync_envs_normalization
 
-    algo = ALGOS[label]
+    algo = benchmarked_algo(label, options.params)
     budget, interval = settings["budget"], settings["interval"]
     hyperparams, conf = zoo_hyperparams(algo, env_id)
     set_random_seed(seed)  # as the zoo's train
@@ -451,7 +466,7 @@ def run(options: argparse.Namespace, budgets: dict[str, int]) -> None:
     out = Path(options.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if options.log_folder is None:
-        options.log_folder = str(out.parent / "pomdp_logs")
+        options.log_folder = str(out.parent / f"{out.stem}_logs")
     planned = [
         (env, label, seed) for env in options.envs for label in options.algos for seed in options.seeds
     ]
@@ -468,7 +483,7 @@ def run(options: argparse.Namespace, budgets: dict[str, int]) -> None:
                     print(f"{env_id} {label} seed {seed}: done, skipped")
                     remove_checkpoint(checkpoint)  # one a kill after the last row left
                     continue
-                settings = run_settings(env_id, label, budgets[env_id], options.n_evals)
+                settings = run_settings(env_id, label, budgets[env_id], options.n_evals, options.params)
                 state = read_checkpoint(checkpoint)
                 if state is not None:
                     check_resumable(state, checkpoint, rows, key, settings, out)
@@ -623,6 +638,8 @@ def table(csv_path: Path, budgets: dict[str, int] = BUDGETS) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from rl_zoo3.utils import StoreDict  # the zoo's own parser of -params
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--envs", nargs="+", default=list(BUDGETS), choices=list(BUDGETS))
@@ -636,7 +653,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-threads", type=int, default=1, help="torch threads")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="the CSV (appended, resumable)")
     parser.add_argument(
-        "--log-folder", default=None, help="rl-zoo3's log folder (default: <out dir>/pomdp_logs)"
+        "--log-folder", default=None, help="rl-zoo3's log folder (default: <out dir>/<out name>_logs)"
+    )
+    parser.add_argument(
+        "--params", nargs="+", default={}, action=StoreDict, metavar="KEY:VALUE",
+        help="hyperparameters over every --algos entry, as the zoo's -params (needs its own --out)",
     )
     parser.add_argument("--plot", action="store_true", help="only draw the learning curves of --out")
     parser.add_argument(
@@ -646,6 +667,8 @@ def main(argv: list[str] | None = None) -> None:
     options = parser.parse_args(argv)
     if not (options.timesteps_scale > 0 and options.n_evals >= 1 and options.eval_episodes >= 1):
         parser.error("--timesteps-scale must be > 0, --n-evals and --eval-episodes >= 1")
+    if options.params and Path(options.out).resolve() == DEFAULT_OUT:
+        parser.error(f"--params {options.params} makes a variant: give it its own --out (not {DEFAULT_OUT})")
     budgets = {env: max(round(budget * options.timesteps_scale), 1) for env, budget in BUDGETS.items()}
     if options.plot:
         png = Path(options.png) if options.png else Path(options.out).with_suffix(".png")

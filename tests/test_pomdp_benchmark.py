@@ -178,3 +178,19 @@ def test_the_curves_leave_out_unfinished_runs(pomdp, tmp_path, capsys):
     pomdp.plot(tmp_path / "pomdp.csv", tmp_path / "pomdp.png")
     assert (tmp_path / "pomdp.png").stat().st_size > 0
     assert f"left out, unfinished: {ENV} remaster 2" in capsys.readouterr().out
+
+
+def test_a_variant_runs_with_its_params_into_its_own_csv_and_logs(pomdp, tmp_path):
+    import yaml
+
+    with pytest.raises(SystemExit):  # the default CSV holds the three algorithms only
+        pomdp.main(["--algos", "remaster", "--params", "discount_k:0.05"])
+    out = tmp_path / "variant.csv"
+    pomdp.main(["--envs", ENV, "--algos", "remaster", "--seeds", "3", "--n-evals", "4", "--eval-episodes", "1",
+                "--n-eval-envs", "1", "--params", "discount_k:0.05", "--out", str(out)])  # fmt: skip
+    with open(out, newline="") as file:
+        assert [int(row["timesteps"]) for row in csv.DictReader(file)] == [0, 200, 400, 600, 800]
+    (config,) = (tmp_path / "variant_logs" / "remaster" / "seed_3").glob(f"remaster/{ENV}_1/{ENV}/config.yml")
+    hyperparams = dict(yaml.unsafe_load(config.read_text()))
+    assert hyperparams["discount_k"] == 0.05  # over the zoo file's entry
+    assert hyperparams["sequence_length"] == 8  # and the algorithm's own -params kept
