@@ -1,0 +1,35 @@
+!!python/object/apply:collections.OrderedDict
+- - - action_noise_decay
+    - 6.305277534515236e-06
+  - - action_noise_floor
+    - 0.2
+  - - action_noise_scale
+    - 0.8527062626041171
+  - - actor_learning_rate
+    - 9.094941216081253e-05
+  - - batch_size
+    - 8
+  - - buffer_size
+    - 500000
+  - - discount_k
+    - 0.01
+  - - learning_rate
+    - 0.00036957993604177136
+  - - n_timesteps
+    - 1000000.0
+  - - neuronal_noise_decay
+    - 6.305277534515236e-06
+  - - noise_schedule_unit
+    - step
+  - - normalize
+    - true
+  - - policy
+    - MtsrnnPolicy
+  - - policy_kwargs
+    - dict(timescales=(2.0, 4.0), noise_std=0.0)
+  - - rho_max
+    - 2.0
+  - - sequence_length
+    - 50
+  - - train_freq
+    - 1

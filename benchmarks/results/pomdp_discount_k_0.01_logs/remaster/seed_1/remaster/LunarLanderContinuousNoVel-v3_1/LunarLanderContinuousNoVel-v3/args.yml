@@ -1,0 +1,11 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - remaster
+  - - benchmark
+    - remaster
+  - - env
+    - LunarLanderContinuousNoVel-v3
+  - - n_timesteps
+    - 1000000
+  - - seed
+    - 1
