@@ -100,6 +100,12 @@ class SequenceReplayBuffer(ReplayBuffer):
         self.unsampled_newest = int(unsampled_newest)
         #: Rows that hold padding (pad_episodes), never a window's start
         self.padding = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        #: Per row, the episodes finished (over all envs) since the last ``reset`` when it was written:
+        #: the age of the data, ``mean_stored_episode``, without a pass over the buffer
+        self.stored_at_episode = np.zeros((self.buffer_size, self.n_envs), dtype=np.int64)
+        self.finished_episodes = 0
+        self._stored_episode_sum = 0
+        self._stored_transitions = 0
 
     def __getstate__(self) -> dict[str, Any]:
         # Pickle (save_replay_buffer, checkpoints) only the rows written so far: at the paper's size
@@ -129,7 +135,36 @@ class SequenceReplayBuffer(ReplayBuffer):
         state.setdefault("pad_episodes", False)
         state.setdefault("unsampled_newest", 0)
         state.setdefault("padding", np.zeros((state["buffer_size"], state["n_envs"]), dtype=bool))
+        if "stored_at_episode" not in state:  # buffers pickled before the age of data was kept
+            state["stored_at_episode"] = np.zeros((state["buffer_size"], state["n_envs"]), dtype=np.int64)
+            written = state["buffer_size"] if state["full"] else state["pos"]
+            state["finished_episodes"] = 0
+            state["_stored_episode_sum"] = 0
+            state["_stored_transitions"] = int((~state["padding"][:written]).sum())
         self.__dict__.update(state)
+
+    def reset(self) -> None:
+        super().reset()
+        self.finished_episodes = 0
+        self._stored_episode_sum = 0
+        self._stored_transitions = 0
+
+    @property
+    def stored_transitions(self) -> int:
+        """Real transitions stored (padding rows left out), over all envs."""
+        return self._stored_transitions
+
+    @property
+    def mean_stored_episode(self) -> float:
+        """Mean, over the stored transitions, of the episodes finished when each was written (nan if empty):
+        with ``finished_episodes``, the age of the data in episodes."""
+        return self._stored_episode_sum / self._stored_transitions if self._stored_transitions else float("nan")
+
+    def _forget_row(self) -> None:
+        """Take row ``pos``, about to be overwritten, out of the running sums of the age of data."""
+        if self.full and not self.padding[self.pos, 0]:
+            self._stored_episode_sum -= int(self.stored_at_episode[self.pos].sum())
+            self._stored_transitions -= self.n_envs
 
     def add(  # type: ignore[override]
         self,
@@ -156,11 +191,17 @@ class SequenceReplayBuffer(ReplayBuffer):
             storage[self.pos] = tensor
         self.episode_starts[self.pos] = episode_start
         self.behaviour_log_probs[self.pos] = behaviour_log_prob
+        self._forget_row()
         self.padding[self.pos] = False
+        self.stored_at_episode[self.pos] = self.finished_episodes
+        self._stored_episode_sum += self.finished_episodes * self.n_envs
+        self._stored_transitions += self.n_envs
+        self.finished_episodes += int(np.count_nonzero(done))
         super().add(obs, next_obs, action, reward, done, infos)  # writes row `pos`, then advances it
         if self.pad_episodes and done[0]:
             # The original's L - 1 padding slots: rows that end every window reaching them (done)
             for _ in range(self.sequence_length - 1):
+                self._forget_row()
                 self.padding[self.pos] = True
                 self.episode_starts[self.pos] = False
                 self.dones[self.pos] = 1.0

@@ -11,6 +11,10 @@ A checkpoint folder ``ckpt-N/`` holds
   random generator the run draws from; with it a resume continues the run exactly as if it had
   not stopped. Checkpoints written before it existed, and those the runner makes from a phase
   model (``collection=False``), resume as before: from the checkpoint's step with new seeds.
+- ``run.json``: the identity of the run it belongs to (``run_dir.COMPARED_CONFIG_KEYS`` of its
+  config); a run with another identity refuses it (``Checkpoints.check_identity``).
+- ``episodes.csv``: the run's episode log up to the checkpoint, so that a checkpoint kept outside the
+  run directory (a checkpoint root) resumes in a fresh clone whose log is older than it.
 
 ``state.json`` names the folder and holds the ``CheckpointState``.
 """
@@ -29,9 +33,18 @@ from typing import Any
 
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_remaster.experiments.run_dir import read_json, write_json_atomic
+from sb3_remaster.experiments.run_dir import (
+    COMPARED_CONFIG_KEYS,
+    config_value,
+    count_rows,
+    extends_protocol,
+    read_json,
+    write_json_atomic,
+)
 
 STATE_FILE = "state.json"
+IDENTITY_FILE = "run.json"
+EPISODES_FILE = "episodes.csv"
 MODEL_FILE = "model.zip"
 BUFFER_FILE = "replay_buffer.pkl"
 COLLECTION_FILE = "collection.pkl"
@@ -120,10 +133,15 @@ class Checkpoints:
         state: CheckpointState,
         with_buffer: bool,
         collection: Mapping[str, Any] | None = None,
+        config: Mapping[str, Any] | None = None,
+        episodes: Path | None = None,
     ) -> CheckpointState:
         """
         Write a checkpoint of ``model`` (with its replay buffer if ``with_buffer``, and the
         collection state ``collection`` if given) at ``state``.
+
+        :param config: The run's config; its identity goes to ``run.json``.
+        :param episodes: The run's ``episodes.csv``; its first ``state.csv_rows`` rows are copied in.
 
         :return: ``state`` with the folder, counter and timing filled in, as written to ``state.json``.
         """
@@ -141,6 +159,11 @@ class Checkpoints:
             with open(tmp / COLLECTION_FILE, "wb") as file:
                 data = {"format": COLLECTION_FORMAT, **collection}
                 pickle.dump(data, file, protocol=pickle.HIGHEST_PROTOCOL)
+        if config is not None:
+            write_json_atomic(tmp / IDENTITY_FILE, {key: config_value(config, key) for key in COMPARED_CONFIG_KEYS})
+        if episodes is not None and episodes.exists():
+            lines = episodes.read_text().splitlines(keepends=True)[: state.csv_rows + 1]
+            (tmp / EPISODES_FILE).write_text("".join(lines))
         # A kill after the rename but before state.json leaves this folder behind: replace it
         shutil.rmtree(self.root / name, ignore_errors=True)
         os.replace(tmp, self.root / name)
@@ -169,6 +192,53 @@ class Checkpoints:
                 f"reads {COLLECTION_FORMAT}"
             )
         return collection
+
+    def check_identity(self, state: CheckpointState, config: Mapping[str, Any]) -> None:
+        """
+        Refuse a checkpoint of another run: its ``run.json`` must hold ``config``'s identity (or
+        that of a run with fewer phases, which ``config`` extends). Checkpoints without one (written
+        before it existed, inside their own run directory) pass.
+
+        :raises ValueError: naming the settings that differ.
+        """
+        identity = read_json(self.path(state, IDENTITY_FILE))
+        if identity is None:
+            return
+        differences = [key for key in COMPARED_CONFIG_KEYS if identity.get(key) != config_value(config, key)]
+        if not differences or extends_protocol(identity, config):
+            return
+        details = "; ".join(
+            f"{key}: checkpoint {identity.get(key)!r}, run {config_value(config, key)!r}" for key in differences
+        )
+        raise ValueError(
+            f"the checkpoint in {self.root / state.dir} belongs to a run with other settings ({details}); "
+            "use another checkpoint root, or delete that checkpoint to start the run over"
+        )
+
+    def restore_episodes(self, state: CheckpointState, episodes: Path) -> bool:
+        """
+        Bring ``episodes`` (the run's log) up to the checkpoint from the checkpoint's copy when it
+        has fewer rows than the checkpoint (a fresh clone of results committed before it). The rows
+        it has must be the copy's first rows: a log that disagrees is never overwritten.
+
+        :return: Whether the log was restored.
+        :raises ValueError: if the log disagrees with the checkpoint's copy.
+        """
+        copy = self.path(state, EPISODES_FILE)
+        if not copy.exists() or count_rows(episodes) >= state.csv_rows:
+            return False
+        have = episodes.read_text().splitlines(keepends=True) if episodes.exists() else []
+        have = [line for line in have if line.endswith("\n")]
+        saved = copy.read_text().splitlines(keepends=True)
+        if have and have != saved[: len(have)]:
+            raise ValueError(
+                f"{episodes} has {len(have) - 1} rows that differ from the checkpoint's copy ({copy}); "
+                "it is left as it is: move it away to resume from the checkpoint, or delete the checkpoint"
+            )
+        tmp = episodes.with_name(f".{episodes.name}.restore.tmp")
+        tmp.write_text("".join(saved))
+        os.replace(tmp, episodes)
+        return True
 
     def remove(self) -> None:
         shutil.rmtree(self.root, ignore_errors=True)

@@ -9,8 +9,14 @@ it, its identity (``config.json``) and its status, the episode log, and the atom
 - ``model_phase<k>.zip`` (``RunDir.phase_model(k)``): the model (with optimiser state) at the end
   of phase k; ``model_final.zip`` (``RunDir.final_model``) the last one.
 - ``checkpoint/``: the latest checkpoint (``checkpoint.Checkpoints``), removed when the run finishes.
+  With a checkpoint root (``RunDir.checkpoint_root``, ``--checkpoint-root``, or the environment
+  variable ``SB3_REMASTER_CHECKPOINT_ROOT``) it is ``<root>/<run path>/checkpoint/`` instead, on
+  scratch storage outside the checkout, while everything else stays here: a fresh clone given the
+  same root resumes the run from it.
 - ``progress.json``: phase and episode counts, for the sweep's progress display.
 - ``error.txt``: the traceback of a run that failed (removed when it is started again).
+- ``episodes.csv.abandoned-<time>``: the whole episode log as it was before a restart from an
+  earlier point cut rows from it (``EpisodeLog``); logged episodes are never dropped.
 - ``done.json``: written last; a run that has it is skipped, unless it is rerun with more phases
   (the same protocol with phases added at the end), when it continues into them.
 """
@@ -23,6 +29,8 @@ import json
 import os
 import re
 import shutil
+import time
+import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +57,9 @@ CHECKPOINT_DIR = "checkpoint"
 TB_DIR = "tb"
 LOCK_FILE = ".lock"
 FINAL_MODEL = "model_final.zip"
+#: The environment variable with the default checkpoint root (``RunDir.checkpoint_root``).
+CHECKPOINT_ROOT_ENV = "SB3_REMASTER_CHECKPOINT_ROOT"
+ABANDONED_PREFIX = f"{CSV_FILE}.abandoned-"
 #: File name of the model at the end of phase k (``RunDir.phase_model``).
 PHASE_MODEL_PATTERN = "model_phase{}.zip"
 #: Episodes between two TensorBoard dumps of a run; a dump holds the last update's ``train/`` statistics.
@@ -115,8 +126,28 @@ def read_episode_log(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     return columns
 
 
+def count_rows(path: Path) -> int:
+    """Complete rows (ending in a newline) of a CSV file after its header; 0 if there is none."""
+    if not path.exists():
+        return 0
+    return sum(1 for line in path.read_text().splitlines(keepends=True)[1:] if line.endswith("\n"))
+
+
+def unique_abandoned_path(root: Path) -> Path:
+    """A new ``episodes.csv.abandoned-<unix time>`` in ``root`` (``-<time>-<k>`` if that one exists)."""
+    stamp = int(time.time())
+    path, k = root / f"{ABANDONED_PREFIX}{stamp}", 1
+    while path.exists():
+        path, k = root / f"{ABANDONED_PREFIX}{stamp}-{k}", k + 1
+    return path
+
+
 class EpisodeLog:
-    """Appends rows to ``episodes.csv``; opening it keeps the first ``keep_rows`` rows only."""
+    """
+    Appends rows to ``episodes.csv``; opening it keeps the first ``keep_rows`` rows only. Before it
+    cuts complete rows (a restart from an earlier point), the whole file is copied to
+    ``episodes.csv.abandoned-<time>``: logged episodes are never lost.
+    """
 
     def __init__(self, path: Path, keep_rows: int) -> None:
         self.path = path
@@ -127,6 +158,16 @@ class EpisodeLog:
         complete = [line for line in lines[1:] if line.endswith("\n")]
         if len(complete) < keep_rows:
             raise ValueError(f"{path} has {len(complete)} rows but the checkpoint expects {keep_rows}")
+        #: The copy made of the log before rows were cut, if any
+        self.abandoned: Path | None = None
+        if len(complete) > keep_rows:
+            self.abandoned = unique_abandoned_path(path.parent)
+            shutil.copyfile(path, self.abandoned)
+            warnings.warn(
+                f"{path}: restarting from episode {keep_rows} cuts {len(complete) - keep_rows} logged episodes; "
+                f"the log as it was is kept in {self.abandoned.name}",
+                stacklevel=3,
+            )
         if len(lines) != keep_rows + 1:  # rows after the checkpoint (or none yet): rewrite
             tmp = path.with_name(f".{path.name}.tmp")
             tmp.write_text(header + "".join(complete[:keep_rows]))
@@ -154,7 +195,8 @@ def plain(data: Any) -> Any:
     return json.loads(json.dumps(data, default=repr))
 
 
-def _config_value(config: Mapping[str, Any], key: str) -> Any:
+def config_value(config: Mapping[str, Any], key: str) -> Any:
+    """``config[key]`` as compared between runs (plain JSON; the default for keys older configs lack)."""
     return plain(config.get(key, _CONFIG_DEFAULTS.get(key)))
 
 
@@ -166,7 +208,7 @@ def config_phases(config: Mapping[str, Any] | None) -> list[Any]:
 def extends_protocol(stored: Mapping[str, Any], config: Mapping[str, Any]) -> bool:
     """Whether ``config`` only adds phases after the stored run's, all else equal."""
     others = [key for key in COMPARED_CONFIG_KEYS if key != "protocol"]
-    if any(_config_value(stored, key) != _config_value(config, key) for key in others):
+    if any(config_value(stored, key) != config_value(config, key) for key in others):
         return False
     stored_phases, new_phases = config_phases(stored), config_phases(config)
     return len(stored_phases) < len(new_phases) and new_phases[: len(stored_phases)] == stored_phases
@@ -184,17 +226,42 @@ class RunDir:
     properties and ``phase_model(k)`` instead of joining names to the path.
 
     :param root: The directory, ``OUT/<variant>/seed_<S>`` for the runner (``RunDir.of``).
+    :param checkpoint_root: Where the heavy checkpoint goes: ``<checkpoint_root>/<run path>/checkpoint``
+        (``run_path``), outside the run directory; ``None``: ``root/checkpoint``.
     """
 
     root: Path
+    checkpoint_root: Path | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", Path(self.root))
+        if self.checkpoint_root is not None:
+            object.__setattr__(self, "checkpoint_root", Path(self.checkpoint_root).expanduser())
 
     @classmethod
-    def of(cls, out: str | os.PathLike[str], variant: str, seed: int) -> RunDir:
+    def of(
+        cls,
+        out: str | os.PathLike[str],
+        variant: str,
+        seed: int,
+        checkpoint_root: str | os.PathLike[str] | None = None,
+    ) -> RunDir:
         """The directory ``run_experiment`` writes variant ``variant``'s seed ``seed`` to under ``out``."""
-        return cls(Path(out) / variant / f"seed_{int(seed)}")
+        root = None if checkpoint_root is None else Path(checkpoint_root)
+        return cls(Path(out) / variant / f"seed_{int(seed)}", root)
+
+    @property
+    def run_path(self) -> Path:
+        """
+        The run's path under a checkpoint root: the run directory relative to the working directory
+        (a clone's root, so that another clone finds the same checkpoint), or, for a directory
+        outside it, its absolute path without the leading ``/``.
+        """
+        absolute = self.root.resolve()
+        try:
+            return absolute.relative_to(Path.cwd().resolve())
+        except ValueError:
+            return absolute.relative_to(absolute.anchor)
 
     def __fspath__(self) -> str:
         return os.fspath(self.root)
@@ -229,7 +296,9 @@ class RunDir:
 
     @property
     def checkpoint_dir(self) -> Path:
-        return self.root / CHECKPOINT_DIR
+        if self.checkpoint_root is None:
+            return self.root / CHECKPOINT_DIR
+        return self.checkpoint_root / self.run_path / CHECKPOINT_DIR
 
     @property
     def lock_path(self) -> Path:
@@ -254,9 +323,20 @@ class RunDir:
                     found[int(match.group(1))] = entry
         return dict(sorted(found.items()))
 
-    def abandoned_log(self, stamp: int) -> Path:
-        """Where ``episodes.csv`` is kept when a run without a checkpoint starts over."""
-        return self.root / f"{CSV_FILE}.abandoned-{int(stamp)}"
+    def abandoned_log(self) -> Path:
+        """A new path to keep ``episodes.csv`` at before a restart cuts it (``episodes.csv.abandoned-<time>``)."""
+        return unique_abandoned_path(self.root)
+
+    def abandoned_logs(self) -> list[Path]:
+        """The episode logs of the attempts abandoned so far, oldest first."""
+        if not self.root.is_dir():
+            return []
+        found = [entry for entry in self.root.iterdir() if entry.name.startswith(ABANDONED_PREFIX)]
+
+        def stamp(entry: Path) -> tuple[int, ...]:  # <time> or <time>-<k>
+            return tuple(int(part) for part in entry.name[len(ABANDONED_PREFIX) :].split("-") if part.isdigit())
+
+        return sorted(found, key=stamp)
 
     # -- reading --
     def exists(self) -> bool:
@@ -293,7 +373,7 @@ class RunDir:
         if extends_protocol(stored, config):
             return "extend"
         differences = [
-            key for key in COMPARED_CONFIG_KEYS if _config_value(stored, key) != _config_value(config, key)
+            key for key in COMPARED_CONFIG_KEYS if config_value(stored, key) != config_value(config, key)
         ]
         if differences:
             details = "; ".join(

@@ -46,9 +46,11 @@ from sb3_remaster.experiments.overrides import (
     resolve_settings,
 )
 from sb3_remaster.experiments.protocol import PAPER_PROTOCOL, Phase, Protocol, derive_seed
+from sb3_remaster.experiments.provenance import provenance
 from sb3_remaster.experiments.reporting import final_success
 from sb3_remaster.experiments.run_dir import (
     CHECKPOINT_DIR,
+    CHECKPOINT_ROOT_ENV,
     COMPARED_CONFIG_KEYS,
     CONFIG_FILE,
     CSV_COLUMNS,
@@ -402,7 +404,14 @@ class _Run:
             recent_success=tuple(self.recent_success),
         )
         collection = {"model": model.get_collection_state(include_env=mid_phase)}
-        self.checkpoints.save(model, state, with_buffer=mid_phase, collection=collection)
+        self.checkpoints.save(
+            model,
+            state,
+            with_buffer=mid_phase,
+            collection=collection,
+            config=self.config,
+            episodes=self.run_dir.episodes_path,
+        )
         self._last_checkpoint = time.monotonic()
         self._checkpoint_timesteps = state.num_timesteps
 
@@ -431,7 +440,7 @@ class _Run:
             and self.run_dir.phase_model(phase.index).exists()
         ]
         if not finished:
-            kept = self.run_dir.abandoned_log(int(time.time()))
+            kept = self.run_dir.abandoned_log()
             os.replace(self.run_dir.episodes_path, kept)
             warnings.warn(
                 f"{self.run_dir}: no checkpoint and no finished phase to resume from; starting over "
@@ -448,15 +457,37 @@ class _Run:
             csv_rows=int(np.sum(np.isin(log["phase"], [p.index for p in finished]))),
             num_timesteps=int(model.num_timesteps),
         )
-        return self.checkpoints.save(model, state, with_buffer=False)
+        return self.checkpoints.save(model, state, with_buffer=False, config=self.config)
+
+    def _record_session(self, model: ReMASTER, state: CheckpointState | None) -> None:
+        """Append this session (its start, where it starts from, and ``provenance``) to ``config.json``."""
+        stored = self.run_dir.read_config() or dict(self.config)
+        session = {
+            "started": time.time(),
+            "from_episode": 0 if state is None else state.csv_rows,
+            "from_timesteps": 0 if state is None else state.num_timesteps,
+            **provenance(model.policy.backend),
+        }
+        self.run_dir.write_config({**stored, "sessions": [*stored.get("sessions", []), session]})
 
     def execute(self) -> RunResult:
         start = time.perf_counter()
-        state = self.checkpoints.latest() or self._state_without_checkpoint()
+        state = self.checkpoints.latest()
+        if state is not None:
+            self.checkpoints.check_identity(state, self.config)
+            if self.checkpoints.restore_episodes(state, self.run_dir.episodes_path):
+                warnings.warn(
+                    f"{self.run_dir.episodes_path} was behind its checkpoint ({self.checkpoints.root}): brought up "
+                    f"to its {state.csv_rows} episodes from the checkpoint's copy",
+                    stacklevel=2,
+                )
+        else:
+            state = self._state_without_checkpoint()
         self.episode_log = self.run_dir.open_episode_log(keep_rows=0 if state is None else state.csv_rows)
         formats = ["tensorboard"] + (["stdout"] if self.verbose else [])
         self.logger = configure(str(self.run_dir.tb_dir), formats)
         model: ReMASTER | None = None
+        session_recorded = False
         try:
             if state is not None:
                 self.phase_index = state.phase
@@ -486,6 +517,9 @@ class _Run:
                     self.recent_success.clear()
                     self.phase_success.clear()
                 assert model is not None
+                if not session_recorded:
+                    self._record_session(model, state)
+                    session_recorded = True
                 for hook in self.variant.hooks_for(phase.index):
                     PHASE_HOOKS[hook](model)
                 if self.phase_callback is not None:
@@ -565,6 +599,7 @@ class _Run:
                 "final_success_last_1000": final,
                 "finished_at": time.time(),
                 "seconds_this_session": round(seconds, 1),
+                "provenance": provenance(model.policy.backend),
             },
         )
         # Only after done.json: a kill in between must not leave a run without both
@@ -646,7 +681,7 @@ def _extend_run(
             csv_rows=int(done["episodes"]),
             num_timesteps=int(model.num_timesteps),
         )
-        run_dir.checkpoints.save(model, state, with_buffer=False)
+        run_dir.checkpoints.save(model, state, with_buffer=False, config=config)
     run_dir.write_config({**config, "created": stored.get("created"), "extended_from": extended_from})
     run_dir.remove_done()
 
@@ -691,6 +726,7 @@ def run_experiment(
     model_class: type[ReMASTER] = ReMASTER,
     stop_at_timesteps: int | None = None,
     stop_when: StopCondition | None = None,
+    checkpoint_root: str | os.PathLike[str] | None = None,
 ) -> RunResult:
     """
     Run one agent of ``variant`` through ``protocol`` into ``out/<variant>/seed_<seed>``, resuming
@@ -726,6 +762,12 @@ def run_experiment(
         phase's per-episode success (0/1, in order) so far, also across a resume; True stops the run
         as a signal does (checkpoint, resumable) and returns ``"stopped"``. The reliability study
         stops a seed at its first collapse this way.
+    :param checkpoint_root: Keep the heavy checkpoint (model, replay buffer, generators) under
+        ``<checkpoint_root>/<run path>/checkpoint`` (``RunDir.run_path``: the run directory relative
+        to the working directory) instead of in the run directory, e.g. on scratch storage outside a
+        checkout; a fresh clone run from its root with the same ``checkpoint_root`` resumes the run
+        exactly. ``None``: the environment variable ``SB3_REMASTER_CHECKPOINT_ROOT`` if set, else the
+        run directory. A checkpoint there of a run with other settings is refused.
     :return: What happened (``RunResult``).
     """
     variant = get_variant(variant)
@@ -739,7 +781,9 @@ def run_experiment(
     settings = resolve_settings(variant, overrides, model_class=model_class)
     check_plan(variant, protocol, settings)
     config = make_config(variant, seed, protocol, settings, model_class=model_class)
-    run_dir = RunDir.of(out, variant.name, seed)
+    if checkpoint_root is None:
+        checkpoint_root = os.environ.get(CHECKPOINT_ROOT_ENV) or None
+    run_dir = RunDir.of(out, variant.name, seed, checkpoint_root)
     status = run_dir.status(config)
     if status == "done":
         return _skipped(run_dir)

@@ -101,6 +101,12 @@ class ReMASTERPolicy(BasePolicy):
         self.action_std = 0.0
         self._build(lr_schedule)
 
+    @property
+    def backend(self) -> str:
+        """Where the core's passes and backward run: ``"cpu-kernels"`` (compiled, ``cpu_kernels``) or ``"pytorch"``."""
+        on_cpu = self.device.type == "cpu"
+        return "cpu-kernels" if (on_cpu if self.cpu_kernels is None else self.cpu_kernels) else "pytorch"
+
     def _build(self, lr_schedule: Schedule) -> None:
         input_dim = int(np.prod(self.observation_space.shape))
         action_dim = int(np.prod(self.action_space.shape))

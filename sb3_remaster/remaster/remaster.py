@@ -643,6 +643,9 @@ class ReMASTER(OffPolicyAlgorithm):
         record("train/actor_target_distance", mean.actor_target_distance.item())
         record("train/action_noise", self.action_noise_amplitude)
         record("train/neuronal_noise", self.neuronal_noise_multiplier)
+        buffer = self.replay_buffer
+        record("replay/stored_transitions", buffer.stored_transitions)
+        record("replay/data_age_episodes", buffer.finished_episodes - buffer.mean_stored_episode)
         outside, total = self._out_of_bounds
         if total:
             # The share over the steps since the previous train(), averaged by the logger over the

@@ -1,0 +1,75 @@
+"""The replay study's arms, runs and page; the buffer's age of data that it reports."""
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from sb3_remaster.common.buffers import SequenceReplayBuffer
+from sb3_remaster.experiments import make_protocol, replay_study
+from sb3_remaster.experiments.run_dir import RunDir
+
+TINY = {
+    "policy.level_sizes": [8, 4],
+    "learning_starts": 24,
+    "batch_size": 4,
+    "sequence_length": 8,
+    "env.max_episode_steps": 24,
+}
+
+
+def test_every_arm_spells_out_the_whole_replay_so_that_defaults_cannot_change_it():
+    for arm in replay_study.ARMS.values():
+        assert set(arm.overrides["replay_buffer_kwargs"]) == {"pad_episodes", "unsampled_newest"}, arm.name
+        assert isinstance(arm.overrides["pass_b_from_stored_state"], bool), arm.name
+    assert replay_study.ARMS["original_replay"].overrides == replay_study.REPLAY_AUTHORS
+    assert replay_study.ARMS["port_replay"].overrides == replay_study.REPLAY_PORT
+    with pytest.raises(ValueError, match="arm must be one of"):
+        replay_study.get_arm("nope")
+
+
+def test_padded_content_counts_the_real_transitions_of_a_padded_buffer():
+    # episodes of 10 steps charge 10 + 4 rows in a buffer of 30 rows at L = 5: two episodes fit
+    content = replay_study.padded_content([10] * 5, buffer_size=30, sequence_length=5)
+    assert content.tolist() == [10, 20, 20, 20, 20]
+
+
+def _buffer(size, pad):
+    return SequenceReplayBuffer(
+        size, spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,)), state_sizes=(3,), sequence_length=4,
+        device="cpu", pad_episodes=pad,
+    )
+
+
+@pytest.mark.parametrize("pad", [False, True])
+def test_the_buffer_tracks_the_age_of_its_data_as_a_pass_over_it_would(pad):
+    rng = np.random.default_rng(0)
+    buffer = _buffer(40, pad)
+    for _ in range(300):
+        done = np.array([rng.random() < 0.15])
+        buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)), np.zeros(1), done, [{}],
+                   rnn_state=(np.zeros((1, 3)),), episode_start=np.array([False]), behaviour_log_prob=np.zeros(1))
+        written = buffer.buffer_size if buffer.full else buffer.pos
+        real = ~buffer.padding[:written, 0]
+        assert buffer.stored_transitions == int(real.sum())
+        assert buffer.mean_stored_episode == pytest.approx(buffer.stored_at_episode[:written, 0][real].mean())
+    assert buffer.full and buffer.finished_episodes > 10
+    buffer.reset()
+    assert buffer.stored_transitions == 0 and np.isnan(buffer.mean_stored_episode)
+
+
+def test_a_tiny_arm_runs_and_its_page_shows_every_seed_with_its_commit_age_and_abandoned_attempts(tmp_path):
+    overrides = {**TINY, "buffer_size": 3000}
+    protocol = make_protocol([12], sequences=["RGB"], decay_episodes=[30])
+    results = replay_study.run(
+        "pad_episodes", [0, 1], root=tmp_path, overrides=overrides, protocol=protocol, log=lambda line: None
+    )
+    assert [r.status for r in results] == ["finished", "finished"]
+    run_dir = RunDir.of(tmp_path / "pad_episodes", "remaster", 0)
+    (run_dir.root / "episodes.csv.abandoned-100").write_text("header\nrow\nrow\n")
+    rows = replay_study.summarize(tmp_path)
+    assert [(row["arm"], row["seed"]) for row in rows] == [("pad_episodes", 0), ("pad_episodes", 1)]
+    assert rows[0]["abandoned_attempts"] == "2" and rows[1]["abandoned_attempts"] == ""
+    assert rows[0]["commit"] and rows[0]["data_age_episodes"] != "" and float(rows[0]["stored_transitions_end"]) > 0
+    text = replay_study.page(tmp_path)
+    assert "| pad_episodes | 0 |" in text and "| pad_episodes | 1 |" in text
+    assert (tmp_path / "summary.csv").exists()
