@@ -13,6 +13,10 @@
 # quarter of n_timesteps, the tuned ones with their study's.
 # Tune with: benchmarks/tune_pomdp.sh ENV_ID STEPS TRIALS (the zoo's -optimize, resumable).
 # The LSTM core: -params policy_kwargs:"dict(rnn_type='lstm')".
+# Replay: ReMASTER's default is the authors' (episodes padded with sequence_length - 1 rows of
+# capacity, the newest max_episode_steps + sequence_length rows held back, pass B from the stored
+# state). The three task entries below were tuned and measured (benchmarks/results/pomdp.csv) with
+# the port's replay, which they keep, so that their numbers reproduce; `default` runs ReMASTER's own.
 
 # Any env without an entry below
 default:
@@ -32,6 +36,8 @@ PendulumNoVel-v1:
   normalize: true
   n_timesteps: !!float 1e5
   policy: 'MtsrnnPolicy'
+  replay_buffer_kwargs: {pad_episodes: false, unsampled_newest: 0}
+  pass_b_from_stored_state: false
   buffer_size: 100000
   learning_rate: !!float 3.6957993604177136e-4
   actor_learning_rate: !!float 9.094941216081253e-5
@@ -55,6 +61,8 @@ MountainCarContinuousNoVel-v0:
   normalize: true
   n_timesteps: !!float 3e5
   policy: 'MtsrnnPolicy'
+  replay_buffer_kwargs: {pad_episodes: false, unsampled_newest: 0}
+  pass_b_from_stored_state: false
   buffer_size: 300000
   discount_k: 0.01
   noise_schedule_unit: step
@@ -83,6 +91,8 @@ LunarLanderContinuousNoVel-v3:
   normalize: true
   n_timesteps: !!float 1e6
   policy: 'MtsrnnPolicy'
+  replay_buffer_kwargs: {pad_episodes: false, unsampled_newest: 0}
+  pass_b_from_stored_state: false
   buffer_size: 500000
   learning_rate: !!float 3.6957993604177136e-4
   actor_learning_rate: !!float 9.094941216081253e-5

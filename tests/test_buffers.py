@@ -119,6 +119,10 @@ class Stream:
 
 
 def make_buffer(n_rows: int, n_envs: int, **kwargs) -> SequenceReplayBuffer:
+    """A buffer of ``n_rows`` rows per env; the port's accounting (a row per step, every row sampled)
+    unless ``kwargs`` say otherwise: the window tests below count rows as steps. The default replay's
+    padding and held-back rows have their own tests."""
+    kwargs = {"pad_episodes": False, "unsampled_newest": 0, **kwargs}
     return SequenceReplayBuffer(
         n_rows * n_envs,
         OBS_SPACE,
@@ -347,6 +351,19 @@ def test_without_timeout_handling_timeouts_count_as_terminal():
 
 
 # ----------------------------------------------------------------------------- 6. uniform coverage
+
+
+def test_a_padded_buffer_trains_every_stored_transition_equally_often():
+    """The default replay's padding rows are never sampled and change nothing of the coverage."""
+    buffer = make_buffer(400, 1, pad_episodes=True)
+    stream = Stream(1)
+    stream.add_to(buffer, 200)
+    assert buffer.padding.any() and not buffer.full
+    _, ks, mask = decode(sample(buffer, 40_000, seed=8))
+    counts = np.bincount(ks[mask > 0], minlength=200)
+    assert counts.size == 200  # every live position is a real step, never a padding row
+    worst = np.abs(counts / counts.mean() - 1).max()
+    assert worst < 0.12, f"not uniform: counts {counts.min()}..{counts.max()} around {counts.mean():.1f}"
 
 
 @pytest.mark.parametrize("config", list(CONFIGS))
@@ -665,9 +682,33 @@ def test_unsampled_newest_rows_are_never_live():
     assert k[mask > 0].max() == stream.newest_k - 7  # and the rows before them still are
 
 
+def test_the_default_replay_is_the_authors_with_one_env_and_unpadded_with_several():
+    defaults = dict(pad_episodes=None, unsampled_newest=None)  # SequenceReplayBuffer's own defaults
+    one = make_buffer(60, 1, max_episode_steps=20, **defaults)
+    assert one.pad_episodes and one.unsampled_newest == 20 + L
+    several = make_buffer(60, 2, max_episode_steps=20, **defaults)
+    assert not several.pad_episodes and several.unsampled_newest == 20 + L
+    # without a known episode limit nothing is held back; the port's replay is two arguments away
+    assert make_buffer(60, 1, **defaults).unsampled_newest == 0
+    port = make_buffer(60, 1, max_episode_steps=20, pad_episodes=False, unsampled_newest=0)
+    assert not port.pad_episodes and port.unsampled_newest == 0
+    # the default pads: the same steps fill a padded buffer's rows sooner, and the newest rows are never live
+    stream = Stream(1)
+    stream.add_to(one, 40)
+    stream_port = Stream(1)
+    stream_port.add_to(port, 40)
+    assert one.full and not port.full
+    _, k, mask = decode(sample(one, 400))
+    # the newest 25 rows: episode 6's 10 steps (k 30-39), 4 padding rows, episode 5's 7 steps
+    # (k 23-29) and the 4 padding rows after episode 4, which ends at k = 22
+    assert k[mask > 0].max() == 22
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(pad_episodes=True, n_envs=2), "pad_episodes"),
+    (dict(pad_episodes="yes"), "pad_episodes must be None"),
     (dict(unsampled_newest=-1), "unsampled_newest"),
+    (dict(max_episode_steps=0), "max_episode_steps"),
 ])
 def test_original_replay_options_are_checked(kwargs, match):
     n_envs = kwargs.pop("n_envs", 1)

@@ -130,7 +130,7 @@ def test_fast_update_step_equals_reference_step():
             policy_kwargs=dict(fast_backward=fast),
         )
         assert model.policy.hand_backward == fast
-        model.learn(total_timesteps=120)
+        model.learn(total_timesteps=300)  # past the default replay's 153 held-back rows
         data = model.replay_buffer.sample(4)
         th.manual_seed(5)
         model.gradient_step(data)
@@ -212,7 +212,7 @@ def pytorch_and_kernel_models(dtype, **policy_kwargs):
     for kernels in (False, True):
         model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=50, buffer_size=2000, batch_size=4,
                          seed=0, policy_kwargs=dict(cpu_kernels=kernels, **policy_kwargs))
-        model.learn(total_timesteps=120)
+        model.learn(total_timesteps=300)  # past the default replay's 153 held-back rows
         model.policy.to(dtype)
         models.append(model)
     return models
@@ -381,7 +381,7 @@ def test_runs_acting_on_the_step_kernel_are_deterministic():
         assert "_kernel_step_cache" in model.policy.core.__dict__
         buffers.append(model.replay_buffer)
     first, second = buffers
-    assert first.pos == second.pos == 300
+    assert first.stored_transitions == second.stored_transitions == 300 and first.pos == second.pos
     for name in ("observations", "actions", "rewards", "dones", "episode_starts", "behaviour_log_probs"):
         np.testing.assert_array_equal(getattr(first, name), getattr(second, name), err_msg=name)
     for a, b in zip(first.rnn_states, second.rnn_states):
@@ -531,7 +531,7 @@ def test_seeded_lstm_runs_on_the_kernels_are_deterministic():
         model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=60, buffer_size=1000, batch_size=4,
                          seed=3, policy_kwargs=dict(rnn_type="lstm", level_sizes=(12,)))
         assert model.policy.hand_backward
-        model.learn(total_timesteps=200)
+        model.learn(total_timesteps=400)  # past the default replay's 153 held-back rows
         assert model._n_updates > 0 and "_kernel_last_forward" in model.policy.core.__dict__
         weights.append(th.nn.utils.parameters_to_vector(model.policy.parameters()).detach())
     assert th.equal(weights[0], weights[1])

@@ -18,7 +18,7 @@ from sb3_remaster.experiments.reliability import (
     write_summary,
 )
 from sb3_remaster.experiments.reporting import write_csv
-from sb3_remaster.experiments.run_dir import CSV_COLUMNS
+from sb3_remaster.experiments.run_dir import CSV_COLUMNS, REPLAY_DEFAULTS
 from sb3_remaster.experiments.runner import resolve_settings
 from sb3_remaster.experiments.variants import get_variant
 
@@ -53,7 +53,8 @@ def test_fisher_exact_matches_hand_computed_values():
 
 
 def test_arms_change_one_thing_and_resolve():
-    assert ARMS["baseline"].overrides == {}
+    assert ARMS["baseline"].overrides == REPLAY_DEFAULTS["port"]  # the replay its runs had, spelled out
+    assert all(arm.overrides["pass_b_from_stored_state"] in (True, False) for arm in ARMS.values())
     for arm in ARMS.values():
         resolve_settings(get_variant("remaster"), dict(arm.overrides))  # every override is a known argument
     settings = resolve_settings(get_variant("remaster"), dict(ARMS["paper_env"].overrides))

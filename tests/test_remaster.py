@@ -14,7 +14,10 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNorm
 from sb3_remaster import ReMASTER, SequenceReplayBuffer
 from sb3_remaster.remaster import NonFiniteLossError
 
-SMALL = dict(learning_starts=64, buffer_size=4000, sequence_length=8, batch_size=4)
+# The default replay pads episodes; the newest rows it holds back (a whole 128-step episode here)
+# would delay the first update past these short runs, so SMALL samples every row
+SMALL = dict(learning_starts=64, buffer_size=4000, sequence_length=8, batch_size=4,
+             replay_buffer_kwargs=dict(unsampled_newest=0))
 CORES = {
     "mtsrnn": dict(level_sizes=(12, 6)),
     "lstm": dict(rnn_type="lstm", level_sizes=(10,)),
@@ -36,7 +39,11 @@ def test_run(rnn_type, n_envs):
     model.learn(total_timesteps=300, progress_bar=True)
     assert model.num_timesteps >= 300
     assert model._n_updates > 0
-    assert model.replay_buffer.pos * n_envs == model.num_timesteps
+    assert model.replay_buffer.stored_transitions == model.num_timesteps
+    # one env pads every finished episode with L - 1 rows (the authors' replay); several envs do not
+    padding = int(model.replay_buffer.padding.sum())
+    assert model.replay_buffer.pos * n_envs == model.num_timesteps + padding
+    assert (padding > 0) == (n_envs == 1)
 
 
 def test_default_construction_matches_paper():
@@ -144,7 +151,7 @@ def test_callbacks(tmp_path):
     assert (tmp_path / "ckpt" / "rl_model_200_steps.zip").exists()
     assert (tmp_path / "ckpt" / "rl_model_replay_buffer_200_steps.pkl").exists()
     # The rollout state was not touched by the evaluation: the stored states continue the stream
-    assert model.replay_buffer.pos == 220
+    assert model.replay_buffer.stored_transitions == 220
 
 
 def test_same_seed_same_run():
@@ -184,8 +191,10 @@ def test_importance_ratio_is_one_on_policy():
     # No training and a constant exploration scale: behaviour and current policy agree exactly
     model = small_model(learning_starts=10_000, action_noise_decay=0.0, policy_kwargs=dict(noise_std=0.0))
     model.learn(total_timesteps=300)
-    targets = model.compute_targets(model.replay_buffer.sample(16))
-    th.testing.assert_close(targets.rho, th.ones_like(targets.rho), atol=1e-4, rtol=0)
+    data = model.replay_buffer.sample(16)
+    live = data.mask > 0  # masked positions may hold padding rows, whose stored action is not the policy's
+    targets = model.compute_targets(data)
+    th.testing.assert_close(targets.rho[live], th.ones_like(targets.rho[live]), atol=1e-4, rtol=0)
     # ... and differs once the policy has changed
     model.learning_starts = 0
     model.learn(total_timesteps=100, reset_num_timesteps=False)
@@ -507,3 +516,34 @@ def test_pass_b_from_stored_state_is_the_originals_pass_b():
     without = model.compute_targets(data)
     assert not th.allclose(with_option.values[:, :, stored], without.values[:, :, stored])
     th.testing.assert_close(with_option.values[:, :, ~stored], without.values[:, :, ~stored])
+
+
+def test_the_default_replay_is_the_authors_and_the_ports_is_an_option():
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=5000)
+    buffer = model.replay_buffer
+    # 128-step episodes of the registered task + 25-step windows: the authors' 153 held-back rows
+    assert buffer.pad_episodes and buffer.unsampled_newest == 153 and model.pass_b_from_stored_state
+    port = ReMASTER(
+        "MtsrnnPolicy",
+        "SequentialTargets-v0",
+        buffer_size=5000,
+        replay_buffer_kwargs=dict(pad_episodes=False, unsampled_newest=0),
+        pass_b_from_stored_state=False,
+    )
+    assert not port.replay_buffer.pad_episodes and port.replay_buffer.unsampled_newest == 0
+    # other envs: their own time limit (Pendulum's 200 steps), none without one, no padding with several envs
+    defaults = dict(replay_buffer_kwargs={})
+    assert small_model(env="Pendulum-v1", **defaults).replay_buffer.unsampled_newest == 200 + SMALL["sequence_length"]
+    unlimited = gym.make("Pendulum-v1", max_episode_steps=None).unwrapped
+    assert small_model(env=unlimited, **defaults).replay_buffer.unsampled_newest == 0
+    assert not small_model(env="Pendulum-v1", n_envs=2, **defaults).replay_buffer.pad_episodes
+
+
+def test_updates_wait_until_the_buffer_holds_a_row_it_may_sample():
+    # learning_starts=10, but the default replay holds back the newest 128 + 8 rows (plus padding)
+    model = small_model(learning_starts=10, replay_buffer_kwargs={})
+    assert model.replay_buffer.unsampled_newest == 136
+    model.learn(total_timesteps=120)
+    assert model._n_updates == 0 and not model.replay_buffer.can_sample
+    model.learn(total_timesteps=200, reset_num_timesteps=False)
+    assert model._n_updates > 0 and model.replay_buffer.can_sample

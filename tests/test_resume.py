@@ -14,7 +14,7 @@ from sb3_remaster.experiments import get_variant, make_protocol, read_episode_lo
 from sb3_remaster.experiments.checkpoint import COLLECTION_FILE, Checkpoints, CheckpointState
 from sb3_remaster.experiments.overrides import resolve_settings
 from sb3_remaster.experiments.protocol import Protocol
-from sb3_remaster.experiments.run_dir import CSV_COLUMNS, RunDir
+from sb3_remaster.experiments.run_dir import CSV_COLUMNS, REPLAY_DEFAULTS, RunDir
 from sb3_remaster.experiments.runner import make_config
 from sb3_remaster.remaster import ReMASTER
 
@@ -250,16 +250,22 @@ def test_committed_run_directories_are_recognised_read_only():
         old_format.append("model_class" not in stored)  # written before config.json named the class
         variant = get_variant(stored["variant"]["name"])
         protocol = Protocol.from_dict(stored["protocol"])
-        settings = resolve_settings(variant, stored["overrides"])
+        # their time's default replay was the port's: the config they ran with says so in full
+        overrides = {**REPLAY_DEFAULTS[stored.get("replay_defaults", "port")], **stored["overrides"]}
+        settings = resolve_settings(variant, overrides)
         config = make_config(variant, stored["seed"], protocol, settings)
         statuses[path] = status = run_dir.status(config)
+        if "replay_defaults" not in stored and not stored["overrides"].get("replay_buffer_kwargs"):
+            today = make_config(variant, stored["seed"], protocol, resolve_settings(variant, stored["overrides"]))
+            with pytest.raises(ValueError, match="other settings"):  # never continued with today's replay
+                run_dir.status(today)
         if run_dir.is_done:
             assert status == "done", path
             done_phases = [phase.index for phase in protocol if variant.runs_phase(phase.index)]
             assert list(run_dir.phase_models()) == done_phases, path
             assert run_dir.final_model.exists()
             out = path.parents[1]
-            result = run_experiment(variant, stored["seed"], out, protocol=protocol, overrides=stored["overrides"])
+            result = run_experiment(variant, stored["seed"], out, protocol=protocol, overrides=overrides)
             assert result.status == "skipped" and result.episodes == run_dir.read_done()["episodes"]
         else:
             assert status == "resume", path

@@ -121,3 +121,28 @@ def test_a_log_that_disagrees_with_the_checkpoint_is_never_overwritten(tmp_path,
     with pytest.raises(ValueError, match="differ from the checkpoint's copy"):
         run_experiment("remaster", 0, "results", protocol=PROTOCOL, overrides=TINY, checkpoint_root=root)
     assert log.read_text() == changed
+
+
+def test_a_run_of_the_old_default_replay_is_never_continued_with_the_new(tmp_path):
+    import inspect
+
+    from sb3_remaster import ReMASTER, SequenceReplayBuffer
+    from sb3_remaster.experiments.run_dir import CURRENT_REPLAY_DEFAULTS, REPLAY_DEFAULTS, config_value
+
+    # the current entry is what ReMASTER and its buffer default to
+    current = REPLAY_DEFAULTS[CURRENT_REPLAY_DEFAULTS]
+    buffer_defaults = inspect.signature(SequenceReplayBuffer).parameters
+    buffer_keys = current["replay_buffer_kwargs"]
+    assert current["replay_buffer_kwargs"] == {key: buffer_defaults[key].default for key in buffer_keys}
+    pass_b = inspect.signature(ReMASTER).parameters["pass_b_from_stored_state"].default
+    assert current["pass_b_from_stored_state"] == pass_b
+    old = {"model_kwargs": {}}  # a config of before: no replay_defaults, the port's replay implied
+    port = {"replay_defaults": "authors", "model_kwargs": dict(REPLAY_DEFAULTS["port"])}
+    new = {"replay_defaults": "authors", "model_kwargs": {}}
+    assert config_value(old, "model_kwargs") == config_value(port, "model_kwargs")
+    assert config_value(old, "model_kwargs") != config_value(new, "model_kwargs")
+    run_dir = RunDir(tmp_path)
+    run_dir.write_config({"variant": {"name": "remaster"}, "seed": 0, "protocol": {}, "model_kwargs": {}})
+    with pytest.raises(ValueError, match="other settings .*model_kwargs"):
+        run_dir.status({"variant": {"name": "remaster"}, "seed": 0, "protocol": {}, **new})
+    assert run_dir.status({"variant": {"name": "remaster"}, "seed": 0, "protocol": {}, **port}) == "resume"

@@ -187,7 +187,7 @@ def network(P, cfg, x, state, noise=None):
 
 def oracle_config(rnn_type="mtsrnn", episode=0, gamma=None, rho_max=PAPER["rho_max"], single_value=False,
                   discount_k=PAPER["discount_k"], noise_std=None, actor_target_clip=math.inf, target_tau=1.0,
-                  pass_b_from_stored_state=False, max_grad_norm=math.inf):
+                  pass_b_from_stored_state=True, max_grad_norm=math.inf):
     taus = MTSRNN_TAUS if rnn_type == "mtsrnn" else (4.0,)  # the LSTM's default tau: gamma 0.96
     if gamma is None:
         gammas = tuple(1.0 - discount_k / tau for tau in taus)
@@ -518,6 +518,14 @@ def test_targets_with_original_pass_b(rnn_type):
     recomputed = oracle_targets(plain_params(model), {**cfg, "pass_b_from_stored_state": False}, data)
     differs = (expected["value_targets"] != recomputed["value_targets"]).any(dim=(0, 1))
     assert differs.tolist() == data.stored_next_start.tolist()
+
+
+@pytest.mark.parametrize("rnn_type", ["mtsrnn", "lstm"])
+def test_targets_with_recomputed_pass_b(rnn_type):
+    """pass_b_from_stored_state=False (the port's replay): pass B's first step recomputed with the current weights."""
+    model = make_model(rnn_type, rho_max=4.0, pass_b_from_stored_state=False)
+    cfg = oracle_config(rnn_type, rho_max=4.0, pass_b_from_stored_state=False)
+    assert_targets_match(model, cfg, make_batch(plain_params(model), cfg, seed=7))
 
 
 def test_targets_from_target_network():

@@ -182,7 +182,9 @@ def test_vec_normalize_and_several_envs_on_a_zoo_env():
     import rl_zoo3.import_envs  # noqa: F401  (registers the NoVel envs)
 
     env = VecNormalize(make_vec_env("PendulumNoVel-v1", n_envs=3, seed=0))
-    model = small_model(env=env, learning_starts=60, noise_schedule_unit="step", action_noise_decay=1e-3)
+    # unsampled_newest=0: the default would hold back 200 + 8 rows per env, past this short run
+    model = small_model(env=env, learning_starts=60, noise_schedule_unit="step", action_noise_decay=1e-3,
+                        replay_buffer_kwargs=dict(unsampled_newest=0))
     model.learn(total_timesteps=240)
     assert model.num_timesteps == 240 and model._n_updates > 0
     assert model.replay_buffer.pos == 80

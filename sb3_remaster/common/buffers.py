@@ -41,11 +41,17 @@ class SequenceReplayBuffer(ReplayBuffer):
     :param optimize_memory_usage: Not supported (next observations are needed per row); must be False.
     :param handle_timeout_termination: Treat time-outs as non-terminal (bootstrap), see SB3 issue #284.
     :param pad_episodes: Charge ``sequence_length - 1`` rows of capacity after every finished
-        episode, as the original's padding slots do (they are never sampled); one env only.
-        Default False: capacity counts real transitions.
+        episode, as the authors' padding slots do (they are never sampled), so an episode of T steps
+        takes T + L - 1 rows; one env only. ``None`` (default): True with one env, False with several
+        (their rows are shared, so there is nothing to pad). False: capacity counts real transitions
+        (the port's accounting, which holds more and older episodes at the same ``buffer_size``).
     :param unsampled_newest: Never sample the newest this many rows (padding rows included): windows
-        are masked as if the write head were that far back. The original's is 153 (``max_steps +
-        L``, its steps whose episode length is not yet known). Default 0.
+        are masked as if the write head were that far back, as the authors' code, which samples a
+        step only once its episode's length is known. ``None`` (default): ``max_episode_steps +
+        sequence_length`` (153 on the paper's task), or 0 when ``max_episode_steps`` is not known.
+        0: every stored row can be sampled.
+    :param max_episode_steps: The env's episode limit (its ``TimeLimit``), for ``unsampled_newest=None``;
+        ``ReMASTER`` passes the env's.
     """
 
     def __init__(
@@ -59,8 +65,9 @@ class SequenceReplayBuffer(ReplayBuffer):
         n_envs: int = 1,
         optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
-        pad_episodes: bool = False,
-        unsampled_newest: int = 0,
+        pad_episodes: bool | None = None,
+        unsampled_newest: int | None = None,
+        max_episode_steps: int | None = None,
     ) -> None:
         if not isinstance(observation_space, spaces.Box):
             raise ValueError(f"SequenceReplayBuffer needs a Box observation_space, got {observation_space}")
@@ -71,10 +78,23 @@ class SequenceReplayBuffer(ReplayBuffer):
             or sequence_length < 1
         ):
             raise ValueError(f"sequence_length must be an integer >= 1, got {sequence_length!r}")
+        if pad_episodes not in (None, True, False):
+            raise ValueError(f"pad_episodes must be None (pad with one env), True or False, got {pad_episodes!r}")
+        if pad_episodes is None:
+            pad_episodes = n_envs == 1
         if pad_episodes and n_envs != 1:
             raise ValueError(f"pad_episodes=True needs n_envs=1 (rows are shared by the envs), got n_envs={n_envs}")
+        if max_episode_steps is not None and not (
+            isinstance(max_episode_steps, (int, np.integer)) and max_episode_steps >= 1
+        ):
+            raise ValueError(f"max_episode_steps must be None or an integer >= 1, got {max_episode_steps!r}")
+        if unsampled_newest is None:
+            unsampled_newest = 0 if max_episode_steps is None else int(max_episode_steps) + int(sequence_length)
         if not (isinstance(unsampled_newest, (int, np.integer)) and unsampled_newest >= 0):
-            raise ValueError(f"unsampled_newest must be an integer >= 0, got {unsampled_newest!r}")
+            raise ValueError(
+                f"unsampled_newest must be None (max_episode_steps + sequence_length) or an integer >= 0, "
+                f"got {unsampled_newest!r}"
+            )
         if buffer_size // n_envs < sequence_length:
             raise ValueError(
                 f"buffer_size ({buffer_size}) must hold at least one window of sequence_length "
@@ -159,6 +179,11 @@ class SequenceReplayBuffer(ReplayBuffer):
         """Mean, over the stored transitions, of the episodes finished when each was written (nan if empty):
         with ``finished_episodes``, the age of the data in episodes."""
         return self._stored_episode_sum / self._stored_transitions if self._stored_transitions else float("nan")
+
+    @property
+    def can_sample(self) -> bool:
+        """Whether a row is stored beyond the newest ``unsampled_newest`` ones (``sample`` needs one)."""
+        return (self.buffer_size if self.full else self.pos) > self.unsampled_newest
 
     def _forget_row(self) -> None:
         """Take row ``pos``, about to be overwritten, out of the running sums of the age of data."""

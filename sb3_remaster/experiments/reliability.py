@@ -41,7 +41,7 @@ from sb3_remaster.experiments.reporting import (
     rank_test,
     write_csv,
 )
-from sb3_remaster.experiments.run_dir import RunDir, RunLockedError, read_episode_log
+from sb3_remaster.experiments.run_dir import REPLAY_DEFAULTS, RunDir, RunLockedError, read_episode_log
 
 #: Where the study's runs go, and where the paper-settings seeds of the reproduction already are.
 RELIABILITY_ROOT = Path("results/reliability")
@@ -84,23 +84,31 @@ PAPER_ENV = {
     "env.reward_obs_index": 5,
 }
 
+#: The replay every arm but ``original_replay`` ran with: the port's (ReMASTER's default until
+#: 2026-12-22), spelled out so that an arm keeps its meaning under today's defaults
+PORT_REPLAY = REPLAY_DEFAULTS["port"]
+
 ARMS: dict[str, Arm] = {
     arm.name: arm
     for arm in (
-        Arm("baseline", "none: the paper's settings as the authors' code runs them"),
-        Arm("paper_env", "the paper text's environment (every paper-vs-code parameter)", PAPER_ENV),
-        Arm("actor_target_clip", "actor targets clipped to the action range [-1, 1]", {"actor_target_clip": 1.0}),
+        Arm("baseline", "none: the paper's settings as the authors' code runs them, the port's replay", PORT_REPLAY),
+        Arm("paper_env", "the paper text's environment (every paper-vs-code parameter)", {**PORT_REPLAY, **PAPER_ENV}),
+        Arm(
+            "actor_target_clip",
+            "actor targets clipped to the action range [-1, 1]",
+            {**PORT_REPLAY, "actor_target_clip": 1.0},
+        ),
         Arm(
             "clip_actions",
             "executed actions clipped to [-1, 1] in the env (the paper's env; the code's turns faster beyond)",
-            {"env.clip_actions": True},
+            {**PORT_REPLAY, "env.clip_actions": True},
         ),
-        Arm("max_grad_norm_1", "each loss's gradient clipped to norm 1", {"max_grad_norm": 1.0}),
-        Arm("rho_max_1", "importance ratio truncated at 1 instead of 16", {"rho_max": 1.0}),
+        Arm("max_grad_norm_1", "each loss's gradient clipped to norm 1", {**PORT_REPLAY, "max_grad_norm": 1.0}),
+        Arm("rho_max_1", "importance ratio truncated at 1 instead of 16", {**PORT_REPLAY, "rho_max": 1.0}),
         Arm(
             "target_network",
             "a Polyak-averaged target network (tau 0.005) for the target passes",
-            {"target_tau": 0.005},
+            {**PORT_REPLAY, "target_tau": 0.005},
         ),
         Arm(
             "original_replay",

@@ -37,7 +37,7 @@ from sb3_remaster.experiments.reliability import (
     stop_at_collapse,
 )
 from sb3_remaster.experiments.reporting import FINAL_EPISODES, final_success, load_training_scalars, rank_test
-from sb3_remaster.experiments.run_dir import RunDir, RunLockedError, count_rows
+from sb3_remaster.experiments.run_dir import REPLAY_DEFAULTS, RunDir, RunLockedError, count_rows
 
 ROOT = Path("results/replay_study")
 #: The arm the others are tested against
@@ -45,10 +45,7 @@ BASELINE = "port_replay"
 
 #: The port's replay: capacity counts real transitions, every row sampleable, pass B's first step
 #: recomputed with the current weights
-REPLAY_PORT: dict[str, Any] = {
-    "replay_buffer_kwargs": {"pad_episodes": False, "unsampled_newest": 0},
-    "pass_b_from_stored_state": False,
-}
+REPLAY_PORT: dict[str, Any] = REPLAY_DEFAULTS["port"]
 #: The authors' replay: L - 1 padding rows of capacity per episode, the newest 128 + 25 rows never
 #: sampled, pass B from the stored state
 REPLAY_AUTHORS: dict[str, Any] = {

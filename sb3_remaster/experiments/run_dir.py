@@ -95,6 +95,17 @@ COMPARED_CONFIG_KEYS = (
 #: The model class of a config written before ``config.json`` recorded one.
 DEFAULT_MODEL_CLASS = "sb3_remaster.remaster.remaster.ReMASTER"
 _CONFIG_DEFAULTS = {"model_class": DEFAULT_MODEL_CLASS}
+#: ReMASTER's default replay when a config was written (its ``replay_defaults``): the port's until
+#: 2026-12-22 (configs without the key), the authors' since. A run's identity holds its replay in
+#: full (``config_value``), so a run of the old defaults is never resumed or extended with the new.
+REPLAY_DEFAULTS: dict[str, dict[str, Any]] = {
+    "port": {"replay_buffer_kwargs": {"pad_episodes": False, "unsampled_newest": 0}, "pass_b_from_stored_state": False},
+    "authors": {
+        "replay_buffer_kwargs": {"pad_episodes": None, "unsampled_newest": None},
+        "pass_b_from_stored_state": True,
+    },
+}
+CURRENT_REPLAY_DEFAULTS = "authors"
 
 
 # ----- files -----------------------------------------------------------------------------------------
@@ -196,8 +207,21 @@ def plain(data: Any) -> Any:
 
 
 def config_value(config: Mapping[str, Any], key: str) -> Any:
-    """``config[key]`` as compared between runs (plain JSON; the default for keys older configs lack)."""
-    return plain(config.get(key, _CONFIG_DEFAULTS.get(key)))
+    """
+    ``config[key]`` as compared between runs (plain JSON; the default for keys older configs lack).
+    ``model_kwargs`` comes with the replay in full: the given replay arguments over the defaults of
+    the config's time (``REPLAY_DEFAULTS``).
+    """
+    value = plain(config.get(key, _CONFIG_DEFAULTS.get(key)))
+    if key == "model_kwargs":
+        defaults = REPLAY_DEFAULTS[config.get("replay_defaults", "port")]
+        given = value or {}
+        value = {
+            **defaults,
+            **given,
+            "replay_buffer_kwargs": {**defaults["replay_buffer_kwargs"], **given.get("replay_buffer_kwargs", {})},
+        }
+    return value
 
 
 def config_phases(config: Mapping[str, Any] | None) -> list[Any]:
@@ -377,8 +401,7 @@ class RunDir:
         ]
         if differences:
             details = "; ".join(
-                f"{key}: stored {stored.get(key, _CONFIG_DEFAULTS.get(key))!r}, now {config.get(key)!r}"
-                for key in differences
+                f"{key}: stored {config_value(stored, key)!r}, now {config_value(config, key)!r}" for key in differences
             )
             raise ValueError(
                 f"{self.root} holds a run with other settings ({details}). Use another --out, or delete the "

@@ -55,6 +55,7 @@ from sb3_remaster.experiments.run_dir import (
     CONFIG_FILE,
     CSV_COLUMNS,
     CSV_FILE,
+    CURRENT_REPLAY_DEFAULTS,
     DONE_FILE,
     ERROR_FILE,
     FINAL_MODEL,
@@ -135,6 +136,7 @@ def make_config(
         "policy_kwargs": plain(settings.policy_kwargs),
         "env_kwargs": plain(settings.env_kwargs),
         "model_class": model_class_name(model_class),
+        "replay_defaults": CURRENT_REPLAY_DEFAULTS,
         "sb3_remaster_version": sb3_remaster.__version__,
     }
 

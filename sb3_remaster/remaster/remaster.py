@@ -83,7 +83,8 @@ class ReMASTER(OffPolicyAlgorithm):
     :param actor_learning_rate: Learning rate of the actor loss's optimiser (paper: 1e-4).
     :param buffer_size: Size of the replay buffer in steps (over all envs).
     :param learning_starts: Steps of collection without training at the start of learning and of
-        every phase (``restart_schedules``), 2560 as the original.
+        every phase (``restart_schedules``), 2560 as the original. Updates also wait until the
+        buffer holds a row older than the newest ones it holds back (``unsampled_newest``).
     :param batch_size: Number of **sequences** per update (paper: 16).
     :param sequence_length: Length of every sequence, the truncated-BPTT window (paper: 25).
     :param train_freq: Update the model every ``train_freq`` steps (paper: 2).
@@ -105,11 +106,13 @@ class ReMASTER(OffPolicyAlgorithm):
         ``tau`` convention: ``target = tau * online + (1 - tau) * target`` after every gradient
         step). 1.0 (default, as the original and the paper) uses the network being trained; e.g.
         0.005 keeps a slowly following copy. Not in the paper.
-    :param pass_b_from_stored_state: Start the target pass B, as the original, from the stored
+    :param pass_b_from_stored_state: Start the target pass B, as the authors' code, from the stored
         (stale) state after each window's first step, except in windows at an episode start shorter
-        than ``sequence_length``; False (default) recomputes that first step with the current
-        weights. With ``replay_buffer_kwargs=dict(pad_episodes=True, unsampled_newest=153)`` this is
-        the original's replay exactly.
+        than ``sequence_length`` (True, default); False recomputes that first step with the current
+        weights. With the buffer's defaults (``pad_episodes`` and ``unsampled_newest``) the replay is
+        the authors' exactly; ``replay_buffer_kwargs=dict(pad_episodes=False, unsampled_newest=0),
+        pass_b_from_stored_state=False`` is the port's replay (capacity counts real transitions,
+        every row sampled), which collapsed on 3 of 6 phase-1 seeds against the authors' 0 of 6.
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
         (spec 6, ``--singlev``).
@@ -136,7 +139,11 @@ class ReMASTER(OffPolicyAlgorithm):
         envs, e.g. ``action_noise_decay=1 / 20_000`` for a task of a few 100k steps). Both count
         from the start of ``learn`` (``reset_num_timesteps=True``) or ``restart_schedules``. Not
         used by a decay given as a schedule of the progress.
-    :param replay_buffer_kwargs: Keyword arguments of ``SequenceReplayBuffer``.
+    :param replay_buffer_kwargs: Keyword arguments of ``SequenceReplayBuffer``. Its defaults are the
+        authors' replay: with one env, every finished episode of T steps takes T + ``sequence_length``
+        - 1 rows of ``buffer_size`` (``pad_episodes``), and the newest ``max_episode_steps +
+        sequence_length`` rows (of the env's time limit; none without one) are not sampled
+        (``unsampled_newest``). With several envs nothing is padded.
     :param policy_kwargs: Arguments of the policy (``rnn_type``, ``level_sizes``, ``timescales``,
         ``noise_std``, ...), see ``ReMASTERPolicy``.
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
@@ -172,7 +179,7 @@ class ReMASTER(OffPolicyAlgorithm):
         max_grad_norm: float = math.inf,
         actor_target_clip: float = math.inf,
         target_tau: float = 1.0,
-        pass_b_from_stored_state: bool = False,
+        pass_b_from_stored_state: bool = True,
         single_value: bool = False,
         critic_loss_scale: float = 1.5,
         actor_loss_scale: float = 0.5,
@@ -290,6 +297,7 @@ class ReMASTER(OffPolicyAlgorithm):
             self.target_policy.set_training_mode(False)
             self.target_policy.requires_grad_(False)
         if self.replay_buffer is None:
+            buffer_kwargs = {"max_episode_steps": self._max_episode_steps(), **self.replay_buffer_kwargs}
             self.replay_buffer = SequenceReplayBuffer(
                 self.buffer_size,
                 self.observation_space,
@@ -298,8 +306,14 @@ class ReMASTER(OffPolicyAlgorithm):
                 sequence_length=self.sequence_length,
                 device=self.device,
                 n_envs=self.n_envs,
-                **self.replay_buffer_kwargs,
+                **buffer_kwargs,
             )
+            # Saved with the model: a model loaded without its env builds the same buffer
+            self.replay_buffer_kwargs = {
+                **self.replay_buffer_kwargs,
+                "pad_episodes": self.replay_buffer.pad_episodes,
+                "unsampled_newest": self.replay_buffer.unsampled_newest,
+            }
         self.level_gammas = self._resolve_gammas()
         self._convert_train_freq()
         self._noise_rng = np.random.default_rng(self.seed)
@@ -310,6 +324,17 @@ class ReMASTER(OffPolicyAlgorithm):
         # Executed action components outside [-1, 1] (scaled), counted between two train() logs
         self._out_of_bounds = np.zeros(2, dtype=np.int64)  # [outside, all]
         self._apply_noise_schedules()
+
+    def _max_episode_steps(self) -> int | None:
+        """The env's episode limit (``env.spec.max_episode_steps``); None without an env or a limit."""
+        if self.env is None:
+            return None
+        try:
+            spec = self.env.get_attr("spec", indices=[0])[0]
+        except AttributeError:
+            return None
+        limit = getattr(spec, "max_episode_steps", None)
+        return int(limit) if limit else None
 
     def _resolve_gammas(self) -> tuple[float, ...]:
         n_levels = self.policy.core.n_levels
@@ -918,7 +943,9 @@ class ReMASTER(OffPolicyAlgorithm):
             if not rollout.continue_training:
                 break
             # The warm-up counts from the start of the current phase (restart_schedules)
-            if self.num_timesteps - self._warmup_start_timestep > self.learning_starts:
+            # ... and until the buffer holds a row it may sample (its newest rows are held back)
+            warm = self.num_timesteps - self._warmup_start_timestep > self.learning_starts
+            if warm and self.replay_buffer.can_sample:
                 # gradient_steps=-1: as many gradient steps as env steps in the rollout (as SB3)
                 gradient_steps = self.gradient_steps if self.gradient_steps >= 0 else rollout.episode_timesteps
                 if gradient_steps > 0:
