@@ -1,5 +1,5 @@
 """
-Put a known configuration at the front of a ReMASTER tuning study (GitHub issue 15), so that the
+Put a known configuration at the front of a ReMASTER tuning study, so that the
 zoo's Optuna (``benchmarks/tune_pomdp.sh``) tries it before it samples its own.
 
 A dozen hyperparameters and the ten or so trials of a task whose trial costs half an hour leave TPE

@@ -1,6 +1,6 @@
 """
 The compiled kernels (``sb3_remaster.common.kernels``) against the torch path they replace, at the
-paper's sizes, one thread, in the same run (GitHub issue 14):
+paper's sizes, one thread, in the same run:
 
 - replay forward: 3 passes x 16 windows = 48 columns, 26 steps, levels (100, 50), 12 inputs, noise
   on; torch ``MTSRNN.forward`` under no_grad against ``mtsrnn_forward_kernel`` (also writing the
@@ -40,6 +40,10 @@ import numpy as np
 import torch as th
 
 from sb3_remaster.common import kernels as K
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, "tests"))
+import kernel_drivers as D  # noqa: E402  (the Python drivers of the kernels, kept beside the tests)
+
 from sb3_remaster.common.recurrent_cores import MTSRNN, LSTMCore
 
 INPUT_DIM, LEVELS, TAUS, NOISE_STD = 12, (100, 50), (2.0, 8.0), 0.2
@@ -77,7 +81,7 @@ def compile_probe() -> None:
     dtype = np.float32
     layout = K.MTSRNNLayout(INPUT_DIM, LEVELS, TAUS)
     theta = (rng.standard_normal(layout.n_params) * 0.1).astype(dtype)
-    replay = K.MTSRNNReplay(layout, SEQ_LEN, N_SEQ, dtype=dtype)
+    replay = D.MTSRNNReplay(layout, SEQ_LEN, N_SEQ, dtype=dtype)
     replay.noise[...] = rng.standard_normal(replay.noise.shape)
     replay.noise_scales[:] = NOISE_STD
     x = replay.x
@@ -100,7 +104,7 @@ def compile_probe() -> None:
     )
     times["mtsrnn_window_store"] = time.perf_counter() - start
     cpu_times["mtsrnn_window_store"] = time.thread_time() - start_cpu
-    stepper = K.MTSRNNStepper(layout, 1, ACTION_DIM, dtype)
+    stepper = D.MTSRNNStepper(layout, 1, ACTION_DIM, dtype)
     start, start_cpu = time.perf_counter(), time.thread_time()
     stepper(x[0, :1])
     times["mtsrnn_step_kernel"] = time.perf_counter() - start
@@ -110,11 +114,11 @@ def compile_probe() -> None:
     w_hh = (rng.standard_normal((4 * H, H)) * 0.1).astype(dtype)
     h0 = np.zeros((N_SEQ, H), dtype)
     start, start_cpu = time.perf_counter(), time.thread_time()
-    out = K.lstm_forward(x[:SEQ_LEN, :N_SEQ], h0, h0, w_ih, w_hh, np.zeros(4 * H, dtype))
+    out = D.lstm_forward(x[:SEQ_LEN, :N_SEQ], h0, h0, w_ih, w_hh, np.zeros(4 * H, dtype))
     times["lstm_forward_kernel"] = time.perf_counter() - start
     cpu_times["lstm_forward_kernel"] = time.thread_time() - start_cpu
     start, start_cpu = time.perf_counter(), time.thread_time()
-    K.lstm_backward(
+    D.lstm_backward(
         x[:SEQ_LEN, :N_SEQ],
         h0,
         h0,
@@ -178,7 +182,7 @@ def main() -> None:
         with th.no_grad():
             return core(x_t, state_t, noise=noise_t)
 
-    replay = K.MTSRNNReplay(layout, SEQ_LEN, N_SEQ, n_blocks=3, n_losses=N_LOSSES, dtype=dtype)
+    replay = D.MTSRNNReplay(layout, SEQ_LEN, N_SEQ, n_blocks=3, n_losses=N_LOSSES, dtype=dtype)
     replay.x[...] = x_t.numpy()
     layout.join(state_t[0::2], out=replay.c0)
     layout.join(state_t[1::2], out=replay.u0)
@@ -278,7 +282,7 @@ def main() -> None:
             with th.inference_mode():
                 return core(obs_t, act_state)
 
-        stepper = K.MTSRNNStepper(layout, n_envs, ACTION_DIM, dtype)
+        stepper = D.MTSRNNStepper(layout, n_envs, ACTION_DIM, dtype)
         stepper.load(core)
         stepper.noise_scales[:] = scales
         obs = obs_t[0].numpy()

@@ -1,9 +1,9 @@
 """
-ReMASTER against recurrent baselines on rl-zoo3's partially observed control tasks (GitHub issue 15).
+ReMASTER against recurrent baselines on rl-zoo3's partially observed control tasks.
 
 Algorithms (``--algos``):
 
-- ``remaster``: ReMASTER with the MTSRNN, hyperparameters from ``hyperparams/remaster.yml``;
+- ``remaster``: ReMASTER with the MTSRNN, hyperparameters from ``sb3_remaster/zoo/remaster.yml``;
 - ``remaster-lstm``: the same with its LSTM core (``policy_kwargs=dict(rnn_type="lstm")``);
 - ``recurrentppo``: sb3-contrib's RecurrentPPO (the zoo's ``ppo_lstm``) with the zoo's tuned hyperparameters
   (``rl_zoo3/hyperparams/ppo_lstm.yml``).
@@ -33,7 +33,7 @@ over the sessions of a resumed run). The zoo's logs (monitor files, config, fina
 
 A variant (an ablation, another hyperparameter) is run with ``--params``, in the zoo's ``-params``
 syntax, over every entry of the chosen ``--algos``; its rows keep the algorithm's label, so it needs
-its own ``--out`` (the default CSV holds the issue's three algorithms only)::
+its own ``--out`` (the default CSV holds the benchmark's three algorithms only)::
 
     python benchmarks/pomdp.py --envs LunarLanderContinuousNoVel-v3 --algos remaster --seeds 0 1 \
         --params discount_k:0.01 --out benchmarks/results/pomdp_discount_k_0.01.csv
@@ -58,12 +58,12 @@ run another one holds, and the CSV is locked for every write.
 
     python benchmarks/pomdp.py --seeds 0 1 2 3 4                 # everything, 5 seeds
     python benchmarks/pomdp.py --seeds 0 --envs PendulumNoVel-v1 --algos remaster recurrentppo
-    python benchmarks/pomdp.py --timesteps-scale 0.01 --seeds 0 --out /tmp/pomdp.csv   # a smoke test
+    python benchmarks/pomdp.py --timesteps-scale 0.01 --seeds 0 --out smoke/pomdp.csv  # a smoke test
     python benchmarks/pomdp.py --plot [--out CSV] [--png PATH]   # learning curves, mean +- S.E.M.
-    python benchmarks/pomdp.py --table [--out CSV]               # the README's tables of final returns
+    python benchmarks/pomdp.py --table [--out CSV]               # the tables of docs/pomdp.md
 
 Costs on one CPU thread, the ``wall_minutes`` of the committed runs (a shared 2-core machine, two to
-four runs at once): ReMASTER with the entries of ``hyperparams/remaster.yml`` 14-21 min per seed on
+four runs at once): ReMASTER with the entries of ``sb3_remaster/zoo/remaster.yml`` 14-21 min per seed on
 Pendulum, 38-46 on MountainCar and 102-110 on LunarLander; RecurrentPPO 10-13, 52-68 and 21-41.
 """
 
@@ -591,7 +591,7 @@ def mean_and_sem(values: list[float]) -> str:
 
 
 def table(csv_path: Path, budgets: dict[str, int] = BUDGETS) -> str:
-    """The README's tables: per env, each algorithm's final return (mean +- S.E.M. over its finished
+    """The tables of docs/pomdp.md: per env, each algorithm's final return (mean +- S.E.M. over its finished
     seeds, and every seed), its wall minutes per seed, Welch's t-test of ReMASTER and of its LSTM
     core against RecurrentPPO, the same for the late mean (``final_rows``), and the zoo's published
     RecurrentPPO number.

@@ -24,6 +24,8 @@ import torch as th
 from throughput import filled_remaster, timed
 from torch.profiler import ProfilerActivity, profile
 
+from sb3_remaster.common.backends import WindowPass
+
 #: Operator kinds for the summary; anything not listed counts as "other".
 KINDS = {
     "matrix products": {"aten::addmm", "aten::addmm_", "aten::mm", "aten::bmm", "aten::matmul", "aten::linear"},
@@ -66,7 +68,9 @@ def update_parts_ms(model, repeats: int) -> dict[str, float]:
         critic_loss, actor_loss = (value_errors**2).mean(), (mean_errors**2).mean()
         value_grad, mean_grad = value_errors * (-2.0 / values.numel()), mean_errors * (-2.0 / means.numel())
         obs, state, outputs = data.observations, data.initial_states, passes.training_outputs
-        grads = policy.gradients_from_heads(obs, state, outputs, means, [value_grad, None], [None, mean_grad])
+        grads = policy.gradients_from_heads(
+            obs, state, outputs, means, [value_grad, None], [None, mean_grad], saved=passes.training_saved
+        )
         return (critic_loss, actor_loss), grads
 
     _, (critic_grads, actor_grads) = gradients()
@@ -89,8 +93,9 @@ def update_parts_ms(model, repeats: int) -> dict[str, float]:
         "replay passes (no grad, 3 blocks)": replay,
         "targets": lambda: model.targets_from_replay(data, passes),
         "heads, losses and backward": gradients,
-        "  of which the core's backward": lambda: policy.core.sequence_gradients(x, data.initial_states, outputs,
-                                                                                   output_grads),
+        "  of which the core's backward": lambda: policy.backend.sequence_gradients(
+            x, data.initial_states, WindowPass(outputs, (), passes.training_saved), output_grads
+        ),
         "both optimiser steps": optimizer_steps,
         "whole update (train, 1 step)": lambda: model.train(gradient_steps=1, batch_size=batch_size),
     }
@@ -109,7 +114,7 @@ def main() -> None:
     th.set_num_threads(1)
     model = filled_remaster()
     with_kernels = update_parts_ms(model, args.updates)
-    model.policy.core.kernels = False
+    model.policy.set_cpu_kernels(False)
     with_pytorch = update_parts_ms(model, args.updates)
     print(f"{'part of an update (ms, median)':40s} {'kernels':>10s} {'PyTorch':>10s}")
     for name in with_kernels:

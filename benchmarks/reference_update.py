@@ -1,7 +1,7 @@
 """
 The yardstick for ReMASTER's update speed: the same update written the plain way, with one
 ``nn.Linear`` per connection, a Python loop over steps, and autograd for everything (two backward
-passes, one per loss). Same maths as ``ReMASTER._gradient_step`` (targets from two no-grad passes,
+passes, one per loss). Same maths as ``ReMASTER.gradient_step`` (targets from two no-grad passes,
 critic and actor losses, two RMSProp optimisers over all parameters); only the speed differs.
 """
 

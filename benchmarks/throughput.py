@@ -224,7 +224,7 @@ def main() -> None:
     # One update, against the plain reference on the same shapes
     model = filled_remaster()
     report("update_ms", update_ms(model, repeats), "ms")
-    model.policy.core.kernels = False
+    model.policy.set_cpu_kernels(False)
     report("update_pytorch_ms", update_ms(model, repeats), "ms  (cpu_kernels=False)")
     report("reference_update_ms", reference_update_ms(model, (100, 50), repeats), "ms")
     results["update_speedup"] = results["reference_update_ms"] / results["update_ms"]

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Tune ReMASTER (the MTSRNN policy) on one of rl-zoo3's POMDP envs with the zoo's own Optuna
-# (GitHub issue 15). Resumable: the study lives in an SQLite file under benchmarks/results/tuning/,
-# and a rerun of the same command goes on until MAX_TRIALS trials have finished.
+# Tune ReMASTER (the MTSRNN policy) on one of rl-zoo3's POMDP envs with the zoo's own Optuna.
+# Resumable: the study lives in an SQLite file under benchmarks/results/tuning/, and a rerun of
+# the same command goes on until MAX_TRIALS trials have finished.
 #
 #   OMP_NUM_THREADS=1 benchmarks/tune_pomdp.sh PendulumNoVel-v1 40000 20
 #

@@ -20,7 +20,7 @@ neuronal noise, the replay sampling) and differs only in the one change it makes
 ``--branches`` lists them (default ``replica,skip,rho1:rho_max=1``). The parent then resumes and
 goes on unchanged to ``--episodes``. Output under ``--out``:
 
-- ``run/``: the rerun's run folder (as ``python -m sb3_remaster.experiments run`` writes it);
+- ``run/``: the rerun's run folder (as ``python -m remaster_lab.experiments run`` writes it);
 - ``<branch>/run/``: each branch's run folder, resumed from the fork and stopped after
   ``--child-episodes`` episodes (it keeps the fork's checkpoint);
 - ``<branch>/diag_*.npy`` (``main`` for the parent): one row per update with the columns of
@@ -51,12 +51,12 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
+from remaster_lab.experiments.overrides import parse_override
+from remaster_lab.experiments.protocol import Phase, make_protocol
+from remaster_lab.experiments.run_dir import RunDir, read_episode_log
+from remaster_lab.experiments.runner import run_experiment
 from sb3_remaster import ReMASTER
 from sb3_remaster.common.type_aliases import ReplayOutputs, SequenceReplayBufferSamples, TrainingTargets, UpdateStats
-from sb3_remaster.experiments.overrides import parse_override
-from sb3_remaster.experiments.protocol import Phase, make_protocol
-from sb3_remaster.experiments.run_dir import RunDir, read_episode_log
-from sb3_remaster.experiments.runner import run_experiment
 
 COLUMNS = (
     "timesteps",  # env steps at the update
@@ -128,7 +128,7 @@ class CounterfactualReMASTER(ReMASTER):
     #: What a branch sets up in this process only, never saved with the model
     _BRANCH_ATTRIBUTES = (
         "diagnostics_dir", "skip_window", "_records", "_optimizer_steps", "_before_step", "_step_grad_norm",
-        "_hooks_registered", "_last_replay", "_undo",
+        "_hooks_registered", "_undo",
     )
 
     def _excluded_save_params(self) -> list[str]:
@@ -164,10 +164,6 @@ class CounterfactualReMASTER(ReMASTER):
         step = th.nn.utils.get_total_norm([p.detach() - before for p, before in zip(params, self._before_step)])
         self._optimizer_steps.append((self._step_grad_norm, float(step)))
 
-    def targets_from_replay(self, data: SequenceReplayBufferSamples, replay: ReplayOutputs) -> TrainingTargets:
-        self._last_replay = replay  # pass A's values and means, for the target offsets
-        return super().targets_from_replay(data, replay)
-
     def gradient_step(self, data: SequenceReplayBufferSamples) -> UpdateStats:
         self._optimizer_steps = []
         window = self.skip_window
@@ -189,12 +185,15 @@ class CounterfactualReMASTER(ReMASTER):
         return stats
 
     def _on_gradient_step(
-        self, data: SequenceReplayBufferSamples, targets: TrainingTargets, stats: UpdateStats
+        self,
+        data: SequenceReplayBufferSamples,
+        targets: TrainingTargets,
+        stats: UpdateStats,
+        replay: ReplayOutputs | None = None,
     ) -> None:
-        if self.diagnostics_dir is None:
+        if self.diagnostics_dir is None or replay is None:
             return
-        live = data.mask.bool()
-        replay = self._last_replay
+        live = data.mask.bool()  # pass A's values and means (replay), for the target offsets
         weighted_td = (targets.values - replay.values)[:, live]
         offsets = (targets.means - replay.means)[live]
         (critic_grad, critic_step), (actor_grad, actor_step) = self._optimizer_steps
@@ -251,9 +250,9 @@ def _copy_run(source: RunDir, target: RunDir) -> None:
     large files hard-linked (checkpoints are replaced, never written in place)."""
     target.root.parent.mkdir(parents=True, exist_ok=True)
     shutil.copytree(
-        source.root, target.root, ignore=shutil.ignore_patterns(".lock", source.checkpoints.root.name, "tb")
+        source.root, target.root, ignore=shutil.ignore_patterns(".lock", source.checkpoint_dir.name, "tb")
     )
-    shutil.copytree(source.checkpoints.root, target.checkpoints.root, copy_function=os.link)
+    shutil.copytree(source.checkpoint_dir, target.checkpoint_dir, copy_function=os.link)
 
 
 def _fork_context() -> multiprocessing.context.BaseContext:
@@ -382,7 +381,7 @@ def main(argv: list[str] | None = None) -> None:
         default=[],
         metavar="KEY=VALUE",
         type=parse_override,
-        help="Passed on to the rerun (as `python -m sb3_remaster.experiments run --set`)",
+        help="Passed on to the rerun (as `python -m remaster_lab.experiments run --set`)",
     )
     parser.add_argument("--summarize", action="store_true", help="Only write summary.md of an existing --out")
     args = parser.parse_args(argv)

@@ -1,20 +1,25 @@
 """
-Regenerate ``docs/results.md`` and every figure and table in ``docs/results/`` from the runs kept in
-the repository (``results/protocol/<variant>/seed_<s>/``: ``episodes.csv``, ``config.json``,
-``done.json``, the TensorBoard logs in ``tb/`` and the ``model_phase<k>.zip`` of every finished
-phase)::
+Regenerate a results page and every figure and table beside it from the runs kept in the
+repository (``<results>/<variant>/seed_<s>/``: ``episodes.csv``, ``config.json``, ``done.json``, the
+TensorBoard logs in ``tb/`` and the ``model_phase<k>.zip`` of every finished phase). The page of
+ReMASTER's defaults, ``docs/results.md``, from the runs at the authors' replay::
 
-    python examples/paper_results.py                 # a few minutes on one core
-    python examples/paper_results.py --skip-analyses # the curves and success tables only (seconds)
+    python examples/paper_results.py --skip-reliability     # a few minutes on one core
+    python examples/paper_results.py --skip-reliability --skip-analyses  # curves and tables only (seconds)
+
+and the page of the port's replay (the defaults before 2026-12-22), with the reliability study::
+
+    python examples/paper_results.py --results results/protocol --out docs/results_port_replay \
+        --doc docs/results_port_replay.md --discussion docs/results_port_replay_discussion.md
 
 The runs themselves come from the project's resumable sweep (about 1.5 h per agent and core)::
 
-    python -m sb3_remaster.experiments sweep --variants remaster,remaster-det,lstm --seeds 0-4 --out results/protocol
+    python -m remaster_lab.experiments sweep --variants remaster,remaster-det,lstm --seeds 0-4 --out results/protocol
 
 What is computed (the choices are explained in the generated page):
 
 - success-rate curves per phase and the final success rate (last 1,000 episodes of each phase,
-  mean and S.E.M. over seeds): ``sb3_remaster.experiments.plot_results``;
+  mean and S.E.M. over seeds): ``remaster_lab.experiments.plotting.plot_results``;
 - how fast each phase is learned: episodes until the 100-episode success rate first reaches 0.8,
   and the mean success over the first 3,000 episodes of the phase (the length of phases 2 and 3);
 - consistency of sub-goal representation (the paper's Table 1) of the model at the end of every
@@ -32,11 +37,21 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from sb3_remaster.analysis import consistency
-from sb3_remaster.analysis.commands import AnalysisError
-from sb3_remaster.experiments import plot_results, reliability
-from sb3_remaster.experiments import reporting as report
-from sb3_remaster.experiments.plotting import plot_training_diagnostics
+from remaster_lab.analysis.commands import AnalysisError
+from remaster_lab.analysis.consistency import build_table
+from remaster_lab.experiments import reliability
+from remaster_lab.experiments.plotting import plot_results, plot_training_diagnostics
+from remaster_lab.reporting.analyses import clamp_agent, consistency_rows, run_clamps
+from remaster_lab.reporting.metrics import (
+    REPORTED_VARIANTS,
+    diagnostics_rows,
+    learning_speed_rows,
+    run_time_rows,
+    training_scalars_of,
+)
+from remaster_lab.reporting.page import PaperResults, build_page, git_commit
+from remaster_lab.reporting.runs import load_runs, not_paper_settings
+from remaster_lab.reporting.tables import write_csv
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -51,7 +66,10 @@ def shown(path: Path) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--results", default=str(REPO / "results" / "protocol"), help="runs directory")
+    parser.add_argument(
+        "--results", default=str(REPO / "results" / "reliability" / "original_replay"),
+        help="runs directory (default: the runs at ReMASTER's defaults, the authors' replay)",
+    )
     parser.add_argument("--out", default=str(REPO / "docs" / "results"), help="figures and tables")
     parser.add_argument("--doc", default=str(REPO / "docs" / "results.md"), help="the generated page")
     parser.add_argument("--discussion", default=str(REPO / "docs" / "results_discussion.md"),
@@ -79,47 +97,47 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # The runs of the reported variants at the paper's settings
     runs = []
-    for run in report.load_runs(results):
-        reason = None if args.allow_overrides else report.not_paper_settings(run)
-        if run.variant in report.REPORTED_VARIANTS and reason is None:
+    for run in load_runs(results):
+        reason = None if args.allow_overrides else not_paper_settings(run)
+        if run.variant in REPORTED_VARIANTS and reason is None:
             runs.append(run)
-        elif run.variant in report.REPORTED_VARIANTS:
+        elif run.variant in REPORTED_VARIANTS:
             print(f"left out: {run.run_dir} ({reason})", file=sys.stderr)
     if not runs:
-        raise SystemExit(f"no runs of {', '.join(report.REPORTED_VARIANTS)} under {results}")
+        raise SystemExit(f"no runs of {', '.join(REPORTED_VARIANTS)} under {results}")
 
     # Curves, success tables and training diagnostics
     plots = plot_results(results, variants=sorted({r.variant for r in runs}), output=out / "success_rate",
                          complete_only=True)
-    speed, times = report.learning_speed_rows(runs), report.run_time_rows(runs)
-    page = report.PaperResults(runs, out, doc, plots, speed, times, results=shown(results))
-    report.write_csv(out / "learning_speed.csv", page.speed)
-    report.write_csv(out / "runs.csv", page.times)
-    training_scalars = report.training_scalars_of(runs)
-    page.diagnostics = report.diagnostics_rows(runs, training_scalars)
-    report.write_csv(out / "training_diagnostics.csv", page.diagnostics)
+    speed, times = learning_speed_rows(runs), run_time_rows(runs)
+    page = PaperResults(runs, out, doc, plots, speed, times, shown(results))
+    write_csv(out / "learning_speed.csv", page.speed)
+    write_csv(out / "runs.csv", page.times)
+    training_scalars = training_scalars_of(runs)
+    page.diagnostics = diagnostics_rows(runs, training_scalars)
+    write_csv(out / "training_diagnostics.csv", page.diagnostics)
     page.diagnostics_plot = plot_training_diagnostics(runs, training_scalars, out / "training_diagnostics")
 
     # The analyses of the phase-end models: consistency (Table 1) and clamping (Figure 5)
     if not args.skip_analyses:
-        per_agent = report.consistency_rows(runs, args.consistency_episodes, args.seed)
-        report.write_csv(out / "consistency_per_agent.csv", per_agent)
-        table = consistency.build_table(per_agent)
+        per_agent = consistency_rows(runs, args.consistency_episodes, args.seed)
+        write_csv(out / "consistency_per_agent.csv", per_agent)
+        table = build_table(per_agent)
         for row in table:
             row["episodes_recorded"] = args.consistency_episodes
-        report.write_csv(out / "consistency_table.csv", table)
+        write_csv(out / "consistency_table.csv", table)
         page.consistency_table = table
         page.consistency_per_agent = per_agent
-        chosen = report.clamp_agent(runs)
+        chosen = clamp_agent(runs)
         if chosen is not None:
             run, phase = chosen
             try:
-                page.clamp = report.run_clamps(run, phase, out, 200, args.clamp_episodes)
+                page.clamp = run_clamps(run, phase, out, 200, args.clamp_episodes)
             except AnalysisError as error:  # e.g. no successful episode to take the clamp states from
                 print(f"no clamping: {error}", file=sys.stderr)
 
-    text = report.build_page(page, report.git_commit(REPO))
-    # The reliability study (issue 16), with the diagnostics of the rerun of seed 4's collapse
+    text = build_page(page, git_commit(REPO))
+    # The reliability study, with the diagnostics of the rerun of seed 4's collapse
     if not args.skip_reliability:
         study = Path(args.reliability)
         rerun = study / "diagnostics_rerun" / "remaster" / "seed_4"

@@ -12,23 +12,23 @@ import numpy as np
 import pytest
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_remaster import ReMASTER
-from sb3_remaster.analysis import (
-    EpisodeRecording,
-    RecordEpisodesCallback,
+from remaster_lab.analysis import commands
+from remaster_lab.analysis.__main__ import main
+from remaster_lab.analysis.clamping import (
     average_segment_states,
-    commands,
     dwell_target,
     first_target_reached,
     make_scenes,
+    segment_midpoints,
+)
+from remaster_lab.analysis.consistency import (
     normalise_time,
     normalised_time_knots,
     profile_consistency,
-    record_episodes,
     recording_consistency,
-    segment_midpoints,
 )
-from sb3_remaster.analysis.__main__ import main
+from remaster_lab.analysis.recording import EpisodeRecording, RecordEpisodesCallback, record_episodes
+from sb3_remaster import ReMASTER
 
 SMALL = dict(learning_starts=64, buffer_size=4000, sequence_length=8, batch_size=4)
 # Large targets make a barely trained agent complete the sequence, so every command has data
@@ -294,8 +294,9 @@ def test_recording_geometry_from_the_env(tmp_path):
 
 def test_analysis_uses_only_the_public_policy_contract():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    sources = [os.path.join(root, "sb3_remaster", "analysis", name)
-               for name in os.listdir(os.path.join(root, "sb3_remaster", "analysis")) if name.endswith(".py")]
+    sources = [os.path.join(root, "remaster_lab", package, name)
+               for package in ("analysis", "reporting")
+               for name in os.listdir(os.path.join(root, "remaster_lab", package)) if name.endswith(".py")]
     for path in sources + [os.path.join(root, "examples", "paper_results.py")]:
         text = open(path).read()
         for pattern in (r"policy\._", r"core\._", r"model\._", r'getattr\(\w*policy, "rnn_type"'):
@@ -493,7 +494,7 @@ def test_commands_return_their_results(model_path, easy_recording_path, tmp_path
 
 def test_module_entry_point():
     result = subprocess.run(
-        [sys.executable, "-m", "sb3_remaster.analysis", "--help"], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "remaster_lab.analysis", "--help"], capture_output=True, text=True, timeout=120
     )
     assert result.returncode == 0
     for command in ("record", "consistency", "pca", "activity", "clamp"):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sb3_remaster.experiments.run_dir import read_episode_log
+from remaster_lab.experiments.run_dir import read_episode_log
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "examples" / "collapse_counterfactual.py"

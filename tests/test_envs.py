@@ -90,7 +90,7 @@ def test_step_before_reset():
         SequentialTargetsEnv().step(np.zeros(2, dtype=np.float32))
 
 
-# ---------------------------------------------------------------- kinematics (spec 1.2, 1.3)
+# ---------------------------------------------------------- kinematics (the authors' code: step() and the walls)
 
 
 def test_straight_move():
@@ -195,7 +195,7 @@ def test_bad_action_shape():
     env.step(np.ones((1, 2), dtype=np.float32))
 
 
-# ---------------------------------------------------------------- reward and termination (spec 1.4, 1.6)
+# ---------------------------------------------------------- reward and termination (the authors' code: reward_fun())
 
 # Straight-line scene along y = 5: the robot passes the targets at x = 5.8, 6.6, 7.4.
 LINE = {"R": (5.85, 5.0), "G": (6.6, 5.2), "B": (7.4, 4.9)}
@@ -310,7 +310,7 @@ def test_raw_env_never_truncates():
         assert step(env, 0.0, 0.0)[2:4] == (False, False)
 
 
-# ---------------------------------------------------------------- observation (spec 1.5)
+# ---------------------------------------------------------- observation (the authors' code: get_obs())
 
 
 def expected_obs(x, y, heading, targets, reward, scale=3.0):
@@ -481,7 +481,7 @@ def test_bad_sequence(sequence):
 
 
 def test_sequence_check_is_public_and_shared_with_the_protocol():
-    from sb3_remaster.experiments import protocol
+    from remaster_lab.experiments import protocol
 
     assert check_sequence("GBR") == "GBR"
     with pytest.raises(ValueError, match=r"^order of the day must be .*'RGB'.*got 'RGX'"):

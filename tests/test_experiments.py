@@ -16,23 +16,26 @@ import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_remaster.experiments import (
-    CSV_COLUMNS,
-    LOW_LEVEL_FROZEN_PARAMETERS,
-    VARIANTS,
-    get_variant,
-    make_protocol,
-    plot_results,
-    read_episode_log,
-    resolve_settings,
-    run_experiment,
-    run_sweep,
-)
-from sb3_remaster.experiments.cli import main as cli_main
-from sb3_remaster.experiments.cli import parse_override
-from sb3_remaster.experiments.protocol import PAPER_PROTOCOL, parse_seeds
-from sb3_remaster.experiments.run_dir import RunDir
+from remaster_lab.experiments.cli import main as cli_main
+from remaster_lab.experiments.overrides import parse_override, resolve_settings
+from remaster_lab.experiments.plotting import plot_results
+from remaster_lab.experiments.protocol import PAPER_PROTOCOL, make_protocol, parse_seeds
+from remaster_lab.experiments.run_dir import CSV_COLUMNS, RunDir, read_episode_log
+from remaster_lab.experiments.runner import run_experiment
+from remaster_lab.experiments.sweep import run_sweep
+from remaster_lab.experiments.variants import VARIANTS, get_variant
 from sb3_remaster.remaster import ReMASTER
+
+# the MTSRNN's: W_yu, W11, b_u1 and the low level's heads
+LOW_LEVEL_FROZEN_PARAMETERS = (
+    "core.input_weight",
+    "core.recurrent_weights.0",
+    "core.biases.0",
+    "action_head.weight",
+    "action_head.bias",
+    "value_heads.0.weight",
+    "value_heads.0.bias",
+)
 
 #: Small networks, buffer and episodes, so that a whole protocol takes a second or two.
 TINY = {
@@ -383,7 +386,7 @@ def _cli_run(out, extra=()):
     args = [
         sys.executable,
         "-m",
-        "sb3_remaster.experiments",
+        "remaster_lab.experiments",
         "run",
         "--variant",
         "remaster",
@@ -512,7 +515,7 @@ def _finished_phase1(tmp_path):
 
 @pytest.mark.parametrize("killed_before", ["config.json", "done.json removal"])
 def test_an_extension_killed_half_way_completes_on_rerun(tmp_path, monkeypatch, killed_before):
-    import sb3_remaster.experiments.run_dir as run_dir_module
+    import remaster_lab.experiments.run_dir as run_dir_module
 
     run_dir = _finished_phase1(tmp_path)
 
@@ -569,7 +572,7 @@ def test_a_sweep_extends_finished_runs_and_control_runs_cannot_be_extended(tmp_p
 
 
 def test_a_checkpoint_folder_left_by_a_kill_does_not_block_the_next(tmp_path):
-    from sb3_remaster.experiments.checkpoint import Checkpoints, CheckpointState
+    from remaster_lab.experiments.checkpoint import Checkpoints, CheckpointState
 
     run_dir = _finished_phase1(tmp_path)
     model = ReMASTER.load(RunDir(run_dir).phase_model(1))
@@ -632,7 +635,7 @@ def test_training_scalars_of_a_resumed_run(tmp_path):
     every tag from the first step the session logged anything at."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from sb3_remaster.experiments.plotting import load_training_scalars
+    from remaster_lab.reporting.runs import load_training_scalars
 
     sessions = (
         {"train/actor_loss": (0, 10, 20, 30), "rollout/success_rate": (0, 10, 20, 30), "train/rho_mean": (10, 20, 30)},
@@ -654,3 +657,24 @@ def test_training_scalars_of_a_resumed_run(tmp_path):
     # asking for one tag alone merges it the same way
     assert load_training_scalars(tmp_path, ["train/actor_loss"])["train/actor_loss"][0].tolist() == [0, 10, 30, 40]
     assert load_training_scalars(tmp_path / "no_run", ["train/actor_loss"]) == {}
+
+
+# ----- the documented commands under their names -----------------------------------------------------
+@pytest.mark.parametrize(
+    "command, expected",
+    [
+        (["remaster_lab.experiments", "variants"], "remaster-det"),
+        (["remaster_lab.experiments.reliability", "arms"], "original_replay"),
+        (["remaster_lab.experiments.replay_study", "arms"], "port_replay"),
+        (["remaster_lab.analysis", "--help"], "consistency"),
+    ],
+)
+def test_the_labs_documented_commands_run_under_their_names(tmp_path, command, expected):
+    """``python -m remaster_lab...`` from any folder, as the README and docs/ give them."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop("PYTHONPATH", None)
+    result = subprocess.run(
+        [sys.executable, "-m", *command], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    assert expected in result.stdout

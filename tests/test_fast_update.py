@@ -318,9 +318,7 @@ def test_acting_with_the_step_kernel_gives_pytorchs_step(policy_kwargs, n_envs, 
     for state, copy in returned:
         for tensor, tensor_copy in zip(state, copy):
             assert th.equal(tensor, tensor_copy)
-    cache = "_kernel_step_views" if policy_kwargs.get("rnn_type") == "lstm" else "_kernel_step_cache"
-    assert cache in kernel_policy.core.__dict__  # the kernel path ran, ...
-    assert cache not in torch_policy.core.__dict__  # ... and only there
+    assert kernel_policy.backend.name == "cpu-kernels" and torch_policy.backend.name == "pytorch"
 
 
 @pytest.mark.parametrize("policy_kwargs", [dict(level_sizes=(8, 4)), dict(rnn_type="lstm", level_sizes=(8,))])
@@ -352,19 +350,19 @@ def test_the_step_kernels_state_is_a_sequence_of_tensors_over_one_array():
     import copy
     import pickle
 
-    from sb3_remaster.common.recurrent_cores import state_arrays
+    from sb3_remaster.common.backends import state_arrays
 
     _, policy = paired_policies(dict(level_sizes=(8, 4)), dtype=th.float32)
     policy.core.noise_multiplier = 0.0
     obs = np.random.default_rng(0).standard_normal((2, 12)).astype(np.float32)
-    _, state = policy.act_with_kernels(obs, policy.initial_state(2), np.array([True, False]))
+    _, state = policy.act(obs, policy.initial_state(2), np.array([True, False]))
     assert len(state) == 4 and [tuple(tensor.shape) for tensor in state] == [(2, 8), (2, 8), (2, 4), (2, 4)]
     for tensor, array in zip(state, state_arrays(state)):
         assert np.shares_memory(tensor.numpy(), array) and np.array_equal(tensor.numpy(), array)
     for other in (copy.deepcopy(state), pickle.loads(pickle.dumps(state))):
         assert type(other) is tuple and all(th.equal(a, b) for a, b in zip(other, state))
     no_starts = np.zeros(2, dtype=bool)
-    steps = [policy.act_with_kernels(obs, s, no_starts) for s in (state, tuple(state), copy.deepcopy(state))]
+    steps = [policy.act(obs, s, no_starts) for s in (state, tuple(state), copy.deepcopy(state))]
     for means, new_state in steps[1:]:
         assert means.tobytes() == steps[0][0].tobytes()
         assert all(th.equal(a, b) for a, b in zip(new_state, steps[0][1]))
@@ -378,7 +376,7 @@ def test_runs_acting_on_the_step_kernel_are_deterministic():
         model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=100, buffer_size=1000, batch_size=4,
                          seed=1, policy_kwargs=dict(level_sizes=(20, 10)))
         model.learn(total_timesteps=300)
-        assert "_kernel_step_cache" in model.policy.core.__dict__
+        assert model.policy.backend.step_buffers  # it acted on the step kernel
         buffers.append(model.replay_buffer)
     first, second = buffers
     assert first.stored_transitions == second.stored_transitions == 300 and first.pos == second.pos
@@ -438,11 +436,17 @@ def test_lstm_kernels_give_autograds_replay_and_gradients(dtype, rtol):
         return (values * value_weights).pow(2).sum(), means.pow(2).sum()
 
     _, reference = torch_policy.loss_gradients(obs, state, losses)
-    core = kernel_policy.core
-    from_replay = kernel_policy.loss_gradients(obs, state, losses, level_outputs=replays[1].training_outputs)[1]
+    training = replays[1]
+    assert training.training_saved is not None  # the gates of the replay's training block
+    # the losses' gradients by the heads' outputs in closed form, then by hand from the replay's gates
+    value_grad = 2.0 * training.training_values * value_weights**2
+    from_replay = kernel_policy.gradients_from_heads(
+        obs, state, training.training_outputs, training.training_means, [value_grad, None],
+        [None, 2.0 * training.training_means], saved=training.training_saved,
+    )
     own_pass = kernel_policy.loss_gradients(obs, state, losses)[1]  # a kernel forward of the window itself
-    del core._kernel_last_forward  # no forward to take the gates from: the backward runs it again
-    again = kernel_policy.loss_gradients(obs, state, losses, level_outputs=replays[1].training_outputs)[1]
+    # without the saved gates the backward runs the forward again
+    again = kernel_policy.loss_gradients(obs, state, losses, level_outputs=training.training_outputs)[1]
     for got in (from_replay, own_pass, again):
         for k in range(2):
             assert len(got[k]) == len(reference[k]) == len(kernel_policy.trainable_parameters())
@@ -456,24 +460,27 @@ def test_lstm_kernels_give_autograds_replay_and_gradients(dtype, rtol):
         assert float((flat - want).norm() / want.norm()) < 1e-12
 
 
-def test_lstm_sequence_gradients_find_the_block_of_the_last_forward():
-    """A block of the last kernel forward (some steps of some columns) gives its gates from that
-    forward: the same gradients as a forward of the block's own; the caller's arrays are left alone."""
+def test_lstm_sequence_gradients_from_a_block_of_a_saved_pass():
+    """A block of a kernel replay (some steps of some columns, ``WindowPass.block``) carries its gates:
+    the same gradients as a pass without them (the forward again); the caller's arrays are left alone."""
+    from sb3_remaster.common.backends import WindowPass
+
     th.manual_seed(8)
-    core = shaken(make_policy({**LSTM_KWARGS, "cpu_kernels": True})).core.double()
+    policy = shaken(make_policy({**LSTM_KWARGS, "cpu_kernels": True})).double()
+    core, backend = policy.core, policy.backend
     x = th.randn(9, 6, 12, dtype=th.float64)
     state = tuple(th.randn(6, 11, dtype=th.float64) for _ in range(2))
-    with th.no_grad():
-        (h_all,), _ = core(x, state)
-        c_all = th.from_numpy(core._kernel_last_forward[2])
+    window = backend.replay(x, state)
+    (h_all,) = window.outputs
+    c_all = th.from_numpy(window.saved.out_c)
     steps, columns = slice(2, 7), slice(1, 4)
-    block = h_all[steps, columns]
+    block = window.block(steps, columns)
+    assert block.saved is not None and block.saved.gates.shape == (4, 5, 3, 11)
     block_state = (h_all[1, columns], c_all[1, columns])
-    assert core._last_forward_arrays(block) is not None and core._last_forward_arrays(block.clone()) is None
     output_grads = [th.randn(2, 5, 3, 11, dtype=th.float64)]
     copy = output_grads[0].clone()
-    found = core.sequence_gradients(x[steps, columns], block_state, (block,), output_grads)
-    fresh = core.sequence_gradients(x[steps, columns], block_state, (block.clone(),), output_grads)
+    found = backend.sequence_gradients(x[steps, columns], block_state, block, output_grads)
+    fresh = backend.sequence_gradients(x[steps, columns], block_state, WindowPass(block.outputs, ()), output_grads)
     assert th.equal(output_grads[0], copy)
     assert [g.shape[1:] for g in found] == [p.shape for p in core.parameters()]
     for a, b in zip(found, fresh):
@@ -493,9 +500,7 @@ def test_lstm_without_kernels_stays_in_pytorch():
     """cpu_kernels=False: nn.LSTM and autograd throughout, no hand-written backward."""
     policy = make_policy({**LSTM_KWARGS, "cpu_kernels": False})
     assert not policy.hand_backward and not policy.core.has_sequence_gradients
-    with th.no_grad():
-        policy.core(th.randn(5, 3, 12), policy.initial_state(3))
-    assert "_kernel_last_forward" not in policy.core.__dict__
+    assert policy.backend.name == "pytorch" and not policy.backend.has_sequence_gradients
     with pytest.raises(NotImplementedError):
         policy.core.sequence_gradients(th.randn(2, 1, 12), policy.initial_state(1), [th.zeros(2, 1, 11)],
                                        [th.zeros(1, 2, 1, 11)])
@@ -532,22 +537,29 @@ def test_seeded_lstm_runs_on_the_kernels_are_deterministic():
                          seed=3, policy_kwargs=dict(rnn_type="lstm", level_sizes=(12,)))
         assert model.policy.hand_backward
         model.learn(total_timesteps=400)  # past the default replay's 153 held-back rows
-        assert model._n_updates > 0 and "_kernel_last_forward" in model.policy.core.__dict__
+        assert model._n_updates > 0 and model.policy.backend.name == "cpu-kernels"
         weights.append(th.nn.utils.parameters_to_vector(model.policy.parameters()).detach())
     assert th.equal(weights[0], weights[1])
 
 
-def test_lstm_kernel_cache_is_not_copied():
-    """The last forward's arrays are a cache: a deep copy or a pickle leaves them out, and works."""
+@pytest.mark.parametrize("policy_kwargs", [dict(level_sizes=(8, 4)), LSTM_KWARGS])
+def test_a_copied_or_pickled_policy_makes_its_own_backend(policy_kwargs):
+    """The backend holds views of the parameters: a deep copy or a pickle of the policy builds its own,
+    over its own parameters, and acts as the original."""
     import copy
     import pickle
 
-    core = make_policy({**LSTM_KWARGS, "cpu_kernels": True}).core
-    x, state = th.randn(4, 2, 12), core.initial_state(2)
-    with th.no_grad():
-        want = core(x, state)[0][0]
-    assert "_kernel_last_forward" in core.__dict__
-    for clone in (copy.deepcopy(core), pickle.loads(pickle.dumps(core))):
-        assert "_kernel_last_forward" not in clone.__dict__
-        with th.no_grad():
-            th.testing.assert_close(clone(x, state)[0][0], want, rtol=0, atol=0)
+    policy = make_policy({**policy_kwargs, "cpu_kernels": True})
+    policy.core.noise_multiplier = 0.0
+    obs = np.random.default_rng(0).standard_normal((2, 12)).astype(np.float32)
+    want = policy.act(obs, policy.initial_state(2), np.array([True, True]))[0]
+    for clone in (copy.deepcopy(policy), pickle.loads(pickle.dumps(policy))):
+        assert clone.backend is not policy.backend and clone.backend.core is clone.core
+        if hasattr(clone.backend, "flat"):  # the MTSRNN's parameters are views of its packed vector
+            storage = clone.backend.flat.untyped_storage().data_ptr()
+            assert clone.core.input_weight.untyped_storage().data_ptr() == storage
+        got = clone.act(obs, clone.initial_state(2), np.array([True, True]))[0]
+        assert got.tobytes() == want.tobytes()
+        with th.no_grad():  # and it follows its own weights, not the original's
+            clone.action_head.bias.add_(1.0)
+        assert not np.allclose(clone.act(obs, clone.initial_state(2), np.array([True, True]))[0], want)

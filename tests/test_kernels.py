@@ -2,6 +2,7 @@
 
 import importlib.util
 
+import kernel_drivers as D
 import numba
 import numpy as np
 import pytest
@@ -105,11 +106,11 @@ def test_tanh_f32():
     assert np.all(np.abs(ours - ref) <= 4.2e-7 * np.abs(ref) + 1e-45)
     assert np.all(np.abs(ours) <= 1.0)
     compiled = np.empty_like(x)
-    K.tanh_kernel(x, compiled)
+    D.tanh_kernel(x, compiled)
     np.testing.assert_array_equal(compiled, ours)  # the same operations in the same order
     x64 = x.astype(np.float64)
     out64 = np.empty_like(x64)
-    K.tanh_kernel(x64, out64)
+    D.tanh_kernel(x64, out64)
     np.testing.assert_allclose(out64, np.tanh(x64), rtol=1e-15, atol=0)
 
 
@@ -151,7 +152,7 @@ def test_mtsrnn_forward_float64(n_levels, noisy):
     x, state, noise = make_window(core, noisy=noisy)
     with th.no_grad():
         outputs, new_state = core(x, state, deterministic=not noisy, noise=noise)
-    got, c_final, u_final = K.mtsrnn_forward(
+    got, c_final, u_final = D.mtsrnn_forward(
         x, state[0::2], state[1::2], *per_level(core), scaled_noise=scaled(core, noise)
     )
     for l in range(n_levels):
@@ -172,7 +173,7 @@ def test_mtsrnn_backward_float64(n_levels, noisy):
         outputs, _ = core(x, state, deterministic=not noisy, noise=noise)
     by_hand = sequence_gradients_by_name(core, x, state, outputs, output_grads)
     weights = per_level(core)
-    got = K.mtsrnn_backward(x, state[0::2], outputs, output_grads, *weights[:4], weights[5])
+    got = D.mtsrnn_backward(x, state[0::2], outputs, output_grads, *weights[:4], weights[5])
     assert list(got) == list(reference)
     for name, ref in reference.items():
         assert got[name].shape == ref.shape
@@ -183,11 +184,11 @@ def test_mtsrnn_backward_float64(n_levels, noisy):
 @pytest.mark.parametrize("n_levels", [2, 3])
 def test_replay_passes_fused_float64(n_levels):
     """One forward over 3 column blocks (seq_len + 1 steps) that writes the training block's store,
-    then the backward from that store, equal the torch passes (as ReMASTER._replay_passes uses them)."""
+    then the backward from that store, equal the torch passes (as ReMASTERPolicy.replay uses them)."""
     core = make_core(n_levels)
     n_seq, seq_len = 2, 5
     layout = K.MTSRNNLayout.from_core(core)
-    replay = K.MTSRNNReplay(layout, seq_len, n_seq, dtype=np.float64)
+    replay = D.MTSRNNReplay(layout, seq_len, n_seq, dtype=np.float64)
     x, state, noise = make_window(core, seq_len=seq_len + 1, batch=3 * n_seq, noisy=True)
     replay.x[...] = x.numpy()
     layout.join(state[0::2], out=replay.c0)
@@ -235,7 +236,7 @@ def test_mtsrnn_float32(n_levels):
     output_grads = [th.randn(N_LOSSES, SEQ_LEN, BATCH, n, dtype=th.float64, generator=gen) for n in core.level_sizes]
     with th.no_grad():
         outputs, new_state = core(x, state, noise=noise)
-    got, _, u_final = K.mtsrnn_forward(
+    got, _, u_final = D.mtsrnn_forward(
         x, state[0::2], state[1::2], *per_level(core), scaled_noise=scaled(core, noise), dtype=np.float32
     )
     assert got[0].dtype == np.float32
@@ -244,7 +245,7 @@ def test_mtsrnn_float32(n_levels):
         assert rel_err(u_final[l], new_state[2 * l + 1]) < RTOL32
     reference = sequence_gradients_by_name(core, x, state, outputs, output_grads)
     weights = per_level(core)
-    grads = K.mtsrnn_backward(x, state[0::2], outputs, output_grads, *weights[:4], weights[5], dtype=np.float32)
+    grads = D.mtsrnn_backward(x, state[0::2], outputs, output_grads, *weights[:4], weights[5], dtype=np.float32)
     for name, ref in reference.items():
         assert grads[name].dtype == np.float32
         assert rel_err(grads[name], ref) < RTOL32, name
@@ -258,7 +259,7 @@ def test_mtsrnn_step(dtype):
     n_envs, action_dim = 3, 2
     head = th.nn.Linear(core.level_sizes[0], action_dim).double()
     layout = K.MTSRNNLayout.from_core(core)
-    stepper = K.MTSRNNStepper(layout, n_envs, action_dim, dtype)
+    stepper = D.MTSRNNStepper(layout, n_envs, action_dim, dtype)
     stepper.load(core, head)
     stepper.noise_scales[:] = core.noise_std
     x, state, noise = make_window(core, seq_len=3, batch=n_envs)
@@ -285,7 +286,7 @@ def test_mtsrnn_step(dtype):
     obs = x[0].numpy().astype(dtype)
     results = []
     for _ in range(2):
-        stepper = K.MTSRNNStepper(layout, n_envs, action_dim, dtype, rng=7, noise_pool_steps=2)
+        stepper = D.MTSRNNStepper(layout, n_envs, action_dim, dtype, rng=7, noise_pool_steps=2)
         stepper.load(core, head)
         stepper.noise_scales[:] = core.noise_std
         results.append(np.stack([stepper(obs).copy() for _ in range(3)]))  # refills the pool once
@@ -293,7 +294,7 @@ def test_mtsrnn_step(dtype):
     assert not np.array_equal(results[0][0], results[0][1])
     drawn = []
     for _ in range(2):
-        K.seed_step_noise(5)
+        D.seed_step_noise(5)
         stepper.c[...] = 0.0
         stepper.u[...] = 0.0
         args = (stepper.theta, layout.dims, stepper.leaks, np.empty(0, dtype), stepper.noise_scales)
@@ -347,13 +348,13 @@ def test_lstm(dtype):
     params = [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_hh_l0]
     reference = [th.autograd.grad((out * output_grads[k]).sum(), params, retain_graph=True) for k in range(N_LOSSES)]
     bias = lstm.bias_ih_l0 + lstm.bias_hh_l0
-    h_seq, c_seq, gates = K.lstm_forward(x, *state, lstm.weight_ih_l0, lstm.weight_hh_l0, bias, dtype=dtype)
+    h_seq, c_seq, gates = D.lstm_forward(x, *state, lstm.weight_ih_l0, lstm.weight_hh_l0, bias, dtype=dtype)
     tol = RTOL64 if dtype == np.float64 else RTOL32
     assert h_seq.dtype == dtype
     assert rel_err(h_seq, out) < tol
     assert rel_err(h_seq[-1], h_n) < tol
     assert rel_err(c_seq[-1], c_n) < tol
-    got = K.lstm_backward(x, *state, h_seq, c_seq, gates, output_grads, lstm.weight_hh_l0, dtype=dtype)
+    got = D.lstm_backward(x, *state, h_seq, c_seq, gates, output_grads, lstm.weight_hh_l0, dtype=dtype)
     for i, name in enumerate(("weight_ih", "weight_hh", "bias")):
         assert got[i].shape == (N_LOSSES, *params[i].shape)
         for k in range(N_LOSSES):

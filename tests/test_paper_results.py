@@ -10,8 +10,9 @@ import pytest
 from test_experiments import TINY, TINY_PROTOCOL
 from torch.utils.tensorboard import SummaryWriter
 
-from sb3_remaster.experiments import read_episode_log, run_experiment
-from sb3_remaster.experiments.reporting import DIAGNOSTIC_TAGS
+from remaster_lab.experiments.run_dir import read_episode_log
+from remaster_lab.experiments.runner import run_experiment
+from remaster_lab.reporting.metrics import DIAGNOSTIC_TAGS
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -94,19 +95,23 @@ def test_the_page_is_generated_from_runs(tmp_path, paper_results):
 
 
 def test_the_committed_results_regenerate(tmp_path, paper_results):
-    """The curves and success tables from the runs in the repository (the analyses are slower)."""
-    results = REPO / "results" / "protocol"
-    if not any(results.rglob("episodes.csv")):
+    """The curves and success tables from the runs in the repository (the analyses are slower): the
+    page of the defaults from its default folder, and the port's replay's, whose replay it names."""
+    defaults, port = REPO / "results" / "reliability" / "original_replay", REPO / "results" / "protocol"
+    if not any(defaults.rglob("episodes.csv")) or not any(port.rglob("episodes.csv")):
         pytest.skip("no runs committed")
     doc = tmp_path / "results.md"
     # Without the study's section, which would rewrite the checkout's results/reliability/summary.csv
     # (test_reliability.py tests it)
-    assert paper_results.main(["--results", str(results), "--out", str(tmp_path / "out"), "--doc", str(doc),
-                               "--skip-analyses", "--skip-reliability"]) == 0
+    assert paper_results.main(["--out", str(tmp_path / "out"), "--doc", str(doc), "--skip-analyses",
+                               "--skip-reliability"]) == 0
     page = doc.read_text()
-    assert "| ReMASTER |" in page
-    assert "from the runs in `results/protocol`" in page and "at the paper's settings (the `ReMASTER` defaults" in page
-    assert "except `" not in page
+    assert "| ReMASTER |" in page and "from the runs in `results/reliability/original_replay`" in page
+    assert "at the paper's settings (the `ReMASTER` defaults" in page and "except `" not in page
+    assert paper_results.main(["--results", str(port), "--out", str(tmp_path / "port"), "--doc", str(doc),
+                               "--skip-analyses", "--skip-reliability", "--allow-overrides"]) == 0
+    page = doc.read_text()
+    assert "from the runs in `results/protocol`" in page and "except `the replay {'replay_buffer_kwargs'" in page
 
 
 def test_a_page_without_the_reliability_study(tmp_path, paper_results):

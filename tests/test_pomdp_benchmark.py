@@ -1,4 +1,4 @@
-"""benchmarks/pomdp.py (issue 15): its CSV, and a killed run going on from its last evaluation."""
+"""benchmarks/pomdp.py: its CSV, and a killed run going on from its last evaluation."""
 
 import csv
 from pathlib import Path
@@ -183,7 +183,7 @@ def test_the_curves_leave_out_unfinished_runs(pomdp, tmp_path, capsys):
 def test_a_variant_runs_with_its_params_into_its_own_csv_and_logs(pomdp, tmp_path):
     import yaml
 
-    with pytest.raises(SystemExit):  # the default CSV holds the issue's three algorithms only
+    with pytest.raises(SystemExit):  # the default CSV holds the benchmark's three algorithms only
         pomdp.main(["--algos", "remaster", "--params", "discount_k:0.05"])
     out = tmp_path / "variant.csv"
     pomdp.main(["--envs", ENV, "--algos", "remaster", "--seeds", "3", "--n-evals", "4", "--eval-episodes", "1",

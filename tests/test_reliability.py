@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from test_experiments import TINY
 
-from sb3_remaster.experiments.reliability import (
+from remaster_lab.experiments.overrides import resolve_settings
+from remaster_lab.experiments.reliability import (
     ARMS,
     PHASE1,
     SUMMARY_COLUMNS,
@@ -17,10 +18,9 @@ from sb3_remaster.experiments.reliability import (
     summarize,
     write_summary,
 )
-from sb3_remaster.experiments.reporting import write_csv
-from sb3_remaster.experiments.run_dir import CSV_COLUMNS, REPLAY_DEFAULTS
-from sb3_remaster.experiments.runner import resolve_settings
-from sb3_remaster.experiments.variants import get_variant
+from remaster_lab.experiments.run_dir import CSV_COLUMNS, REPLAY_DEFAULTS
+from remaster_lab.experiments.variants import get_variant
+from remaster_lab.reporting.tables import write_csv
 
 
 def test_rolling_success_is_the_trailing_mean():
@@ -91,7 +91,7 @@ def test_summary_reads_runs_of_both_roots(tmp_path):
 def test_collapse_timeline_bins_the_logged_diagnostics_around_each_collapse(tmp_path):
     from stable_baselines3.common.logger import configure
 
-    from sb3_remaster.experiments.reliability import collapse_timeline, plot_collapse_diagnostics
+    from remaster_lab.experiments.reliability import collapse_timeline, plot_collapse_diagnostics
 
     run_dir = tmp_path / "run"
     # 10 env steps per episode; the saturation diagnostic jumps 100 episodes before the fall
@@ -113,7 +113,7 @@ def test_collapse_timeline_bins_the_logged_diagnostics_around_each_collapse(tmp_
 
 
 def test_page_section_lists_every_seed_and_tests_each_arm(tmp_path):
-    from sb3_remaster.experiments.reliability import page_section
+    from remaster_lab.experiments.reliability import page_section
 
     for seed in range(3):  # baseline: every seed collapses
         write_run(tmp_path / "protocol/remaster" / f"seed_{seed}", [1] * 500 + [0] * 11_500)
@@ -131,7 +131,7 @@ def test_page_section_lists_every_seed_and_tests_each_arm(tmp_path):
 
 
 def test_stop_at_collapse_fires_at_the_first_collapse_only_from_the_newest_episodes():
-    from sb3_remaster.experiments.reliability import stop_at_collapse
+    from remaster_lab.experiments.reliability import stop_at_collapse
 
     success = np.array([1] * 3000 + [0] * 200)
     fired = [n for n in range(1, len(success) + 1) if stop_at_collapse(None, success[:n])]
@@ -143,7 +143,7 @@ def test_stop_at_collapse_fires_at_the_first_collapse_only_from_the_newest_episo
 
 
 def test_rank_auc_is_the_probability_that_a_positive_exceeds_a_negative():
-    from sb3_remaster.experiments.reliability import rank_auc
+    from remaster_lab.experiments.reliability import rank_auc
 
     assert rank_auc(np.array([3.0, 4.0, 5.0]), np.array([1.0, 2.0, 3.0])) == pytest.approx(8.5 / 9)
     assert rank_auc(np.array([1.0]), np.array([1.0])) == 0.5
@@ -153,7 +153,7 @@ def test_rank_auc_is_the_probability_that_a_positive_exceeds_a_negative():
 def test_precursor_auc_finds_a_diagnostic_that_rises_before_each_collapse(tmp_path):
     from stable_baselines3.common.logger import configure
 
-    from sb3_remaster.experiments.reliability import precursor_auc
+    from remaster_lab.experiments.reliability import precursor_auc
 
     runs = []
     for seed, collapses in enumerate((True, False)):
@@ -175,7 +175,7 @@ def test_precursor_auc_finds_a_diagnostic_that_rises_before_each_collapse(tmp_pa
 
 
 def test_an_arm_stops_at_two_collapsed_seeds_or_one_below_the_target():
-    from sb3_remaster.experiments.reliability import arm_stop_reason
+    from remaster_lab.experiments.reliability import arm_stop_reason
 
     def row(seed, final="", collapses=0, arm="target_network"):
         return {"arm": arm, "seed": seed, "final_success": final, "collapses": collapses}
@@ -191,10 +191,10 @@ def test_an_arm_stops_at_two_collapsed_seeds_or_one_below_the_target():
 
 
 def test_relearn_extends_the_arms_finished_remaster_runs_and_runs_the_other_variants(tmp_path):
-    from sb3_remaster.experiments.protocol import make_protocol
-    from sb3_remaster.experiments.reliability import relearn
-    from sb3_remaster.experiments.run_dir import RunDir, read_episode_log
-    from sb3_remaster.experiments.runner import run_experiment
+    from remaster_lab.experiments.protocol import make_protocol
+    from remaster_lab.experiments.reliability import relearn
+    from remaster_lab.experiments.run_dir import RunDir, read_episode_log
+    from remaster_lab.experiments.runner import run_experiment
 
     arm = ARMS["original_replay"]
     phase1 = make_protocol([3], sequences=["RGB"], decay_episodes=[30])
@@ -234,9 +234,9 @@ def test_relearn_extends_the_arms_finished_remaster_runs_and_runs_the_other_vari
 
 def test_relearn_skips_a_run_that_another_process_holds(tmp_path):
     """Two processes may share the seeds: a run held by one is skipped by the other, which goes on."""
-    from sb3_remaster.experiments.protocol import make_protocol
-    from sb3_remaster.experiments.reliability import relearn
-    from sb3_remaster.experiments.run_dir import RunDir
+    from remaster_lab.experiments.protocol import make_protocol
+    from remaster_lab.experiments.reliability import relearn
+    from remaster_lab.experiments.run_dir import RunDir
 
     root = tmp_path / "reliability"
     protocol = make_protocol([2], sequences=["RGB"], decay_episodes=[10])
@@ -251,7 +251,7 @@ def test_relearn_skips_a_run_that_another_process_holds(tmp_path):
 
 
 def test_relearn_refuses_a_stopped_arm_and_unknown_variants(tmp_path):
-    from sb3_remaster.experiments.reliability import relearn
+    from remaster_lab.experiments.reliability import relearn
 
     with pytest.raises(ValueError, match="unknown variant 'nope'"):
         relearn("original_replay", [0], ["nope"], tmp_path, tmp_path)

@@ -336,7 +336,7 @@ def test_update_stats_diagnostics_are_consistent():
     seen = []
 
     class Recording(ReMASTER):
-        def _on_gradient_step(self, data, targets, stats):
+        def _on_gradient_step(self, data, targets, stats, replay=None):
             seen.append((data, targets, stats))
 
     model = Recording("MtsrnnPolicy", "SequentialTargets-v0", policy_kwargs=dict(level_sizes=(12, 6), noise_std=0.0),
@@ -431,40 +431,46 @@ class BoxActionEnv(gym.Env):
 @pytest.mark.parametrize("action_dim", [1, 2, 3, 9])
 @pytest.mark.parametrize("n_envs", [1, 3])
 def test_compiled_exploration_is_the_numpy_exploration(action_dim, n_envs):
-    """On the CPU kernels the exploration is one compiled call (``_explore_with_kernels``): bit for bit
-    ``_explore``'s OU noise, actions, behaviour log-densities and counts of actions out of bounds, at
-    restarts, at the clip (also at amplitude 0, whose clip bounds are zeros) and beyond the bounds."""
+    """``AnnealedOUNoise.step`` compiled (the kernels backend's) is bit for bit its numpy step: the OU
+    noise, actions, behaviour log-densities and counts of actions out of bounds, at restarts, at the
+    clip (also at amplitude 0, whose clip bounds are zeros) and beyond the bounds."""
     from copy import deepcopy
 
-    model = small_model(env=DummyVecEnv([lambda: BoxActionEnv(action_dim)] * n_envs), ou_clip=0.5)
-    ou = model._ou_noise
+    from sb3_remaster.common.noise import AnnealedOUNoise
+
+    ou = AnnealedOUNoise(n_envs, action_dim, theta=0.3, clip=0.5, rng=np.random.default_rng(7))
+    space = gym.spaces.Box(-2.0, np.linspace(0.5, 3.0, action_dim).astype(np.float32), dtype=np.float32)
     rng = np.random.default_rng(action_dim)
+    counts = [0, 0]
     for step in range(15):
-        means = np.tanh(2.0 * rng.standard_normal((n_envs, action_dim))).astype(np.float32)
+        means = np.tanh(2.0 * rng.standard_normal((n_envs, action_dim)))
         starts = rng.random(n_envs) < 0.3
         amplitude = (0.8, 0.0, 2.5)[step % 3]
-        before = (ou.noise, deepcopy(ou.rng), model._out_of_bounds.copy())
+        before = (ou.noise, deepcopy(ou.rng))
         results = []
-        for explore, policy_means in ((model._explore_with_kernels, means), (model._explore, means.astype(np.float64))):
-            ou.noise, ou.rng, model._out_of_bounds = before[0], deepcopy(before[1]), before[2].copy()
-            action, scaled = explore(policy_means, starts, amplitude)
-            results.append((action, scaled, model._behaviour_log_prob, ou.noise, model._out_of_bounds))
-        for compiled, numpy_ in zip(*results):
-            assert compiled.dtype == numpy_.dtype and compiled.shape == numpy_.shape
-            assert compiled.tobytes() == numpy_.tobytes()
-    assert 0 < model._out_of_bounds[0] < model._out_of_bounds[1] == 15 * n_envs * action_dim
+        for compiled in (True, False):
+            ou.noise, ou.rng = before[0], deepcopy(before[1])
+            explored = ou.step(means, starts, amplitude, amplitude + 1e-3, space.low, space.high, compiled=compiled)
+            results.append((*explored[:3], ou.noise, explored.out_of_bounds))
+        for compiled_value, numpy_value in zip(results[0], results[1]):
+            compiled_array, numpy_array = np.asarray(compiled_value), np.asarray(numpy_value)
+            assert compiled_array.dtype == numpy_array.dtype and compiled_array.shape == numpy_array.shape
+            assert compiled_array.tobytes() == numpy_array.tobytes()
+        counts[0] += results[0][4]
+        counts[1] += n_envs * action_dim
+    assert 0 < counts[0] < counts[1]
 
 
 def test_runs_with_the_compiled_exploration_are_the_numpy_runs(monkeypatch):
-    """A seeded run on the CPU kernels stores the same steps with the compiled exploration as with
-    ``_explore`` (the numpy code of ``cpu_kernels=False``)."""
+    """A seeded run on the CPU kernels stores the same steps with the compiled exploration as with the
+    numpy one (``compiled_exploration`` of the backend off)."""
     buffers = []
     for compiled in (True, False):
         model = small_model(n_envs=2)
+        assert model.policy.backend.compiled_exploration
         if not compiled:
-            monkeypatch.setattr(model, "_explore_with_kernels", lambda *args: None)
+            monkeypatch.setattr(model.policy.backend, "compiled_exploration", False)
         model.learn(total_timesteps=300)
-        assert ("_exploration_cache" in model.__dict__) == compiled
         states = model.acting_inputs.states
         assert type(states) is tuple and [tuple(t.shape) for t in states] == [(2, 12), (2, 12), (2, 6), (2, 6)]
         buffers.append(model.replay_buffer)

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
+from remaster_lab.experiments import replay_study
+from remaster_lab.experiments.protocol import make_protocol
+from remaster_lab.experiments.run_dir import RunDir
 from sb3_remaster.common.buffers import SequenceReplayBuffer
-from sb3_remaster.experiments import make_protocol, replay_study
-from sb3_remaster.experiments.run_dir import RunDir
 
 TINY = {
     "policy.level_sizes": [8, 4],

@@ -1,5 +1,5 @@
-"""The reporting of a results directory (sb3_remaster.experiments.reporting): final success, the
-mean ± S.E.M. text, tables, CSV files and the page's metrics."""
+"""The reporting of a results directory (remaster_lab.reporting): final success, the mean ± S.E.M.
+text, tables, CSV files, the claims and the page's metrics."""
 
 import csv
 import dataclasses
@@ -10,15 +10,30 @@ import numpy as np
 import pytest
 from test_experiments import TINY, TINY_PROTOCOL
 
-from sb3_remaster.analysis.consistency import format_mean_std
-from sb3_remaster.experiments import read_episode_log, run_experiment
-from sb3_remaster.experiments import reporting as report
-from sb3_remaster.experiments.protocol import PAPER_PROTOCOL
+from remaster_lab.analysis.consistency import format_mean_std
+from remaster_lab.experiments.protocol import PAPER_PROTOCOL
+from remaster_lab.experiments.run_dir import read_episode_log
+from remaster_lab.experiments.runner import run_experiment
+from remaster_lab.reporting.claims import claims_rows, difference_verdict
+from remaster_lab.reporting.metrics import (
+    DIAGNOSTIC_TAGS,
+    diagnostics_rows,
+    episodes_to_learn,
+    final_table,
+    final_table_rows,
+    format_table,
+    learning_speed_rows,
+    run_time_rows,
+)
+from remaster_lab.reporting.page import clamp_table_rows
+from remaster_lab.reporting.runs import RunData, load_runs, not_paper_settings, phase_step_ranges
+from remaster_lab.reporting.statistics import final_success, final_success_by_phase, mean_sem, paired_test, rank_test
+from remaster_lab.reporting.tables import format_mean_sem, format_number, markdown_table, write_csv
 
 
 def make_run(success, phase=1, finished=True, seed=0, variant="remaster"):
     """A RunData of one phase without files."""
-    return report.RunData(
+    return RunData(
         variant, seed, Path("/nonexistent"), PAPER_PROTOCOL, {phase: np.asarray(success)},
         frozenset({phase}) if finished else frozenset(), {phase: 10 * len(success)},
     )
@@ -27,33 +42,33 @@ def make_run(success, phase=1, finished=True, seed=0, variant="remaster"):
 # ----- the basic pieces --------------------------------------------------------------------------
 def test_final_success_is_the_mean_of_the_last_episodes():
     success = np.r_[np.zeros(500, dtype=int), np.ones(1000, dtype=int)]
-    assert report.final_success(success) == 1.0  # the last 1,000 by default
-    assert report.final_success(success, last=1500) == pytest.approx(2 / 3)
-    assert report.final_success([1, 0, 1, 1], last=1000) == 0.75  # fewer episodes: all of them
-    assert report.final_success([0, 1], last=1) == 1.0
-    assert math.isnan(report.final_success([]))
+    assert final_success(success) == 1.0  # the last 1,000 by default
+    assert final_success(success, last=1500) == pytest.approx(2 / 3)
+    assert final_success([1, 0, 1, 1], last=1000) == 0.75  # fewer episodes: all of them
+    assert final_success([0, 1], last=1) == 1.0
+    assert math.isnan(final_success([]))
     with pytest.raises(ValueError):
-        report.final_success([1], last=0)
+        final_success([1], last=0)
 
 
 def test_final_success_by_phase_of_an_episode_log():
     log = {"phase": np.array([1, 1, 1, 2, 2, 3]), "success": np.array([0, 1, 1, 0, 0, 1])}
-    assert report.final_success_by_phase(log) == {1: pytest.approx(2 / 3), 2: 0.0, 3: 1.0}
-    assert report.final_success_by_phase(log, last=1) == {1: 1.0, 2: 0.0, 3: 1.0}
+    assert final_success_by_phase(log) == {1: pytest.approx(2 / 3), 2: 0.0, 3: 1.0}
+    assert final_success_by_phase(log, last=1) == {1: 1.0, 2: 0.0, 3: 1.0}
 
 
 def test_mean_sem_over_the_finite_values():
-    mean, sem, n = report.mean_sem([0.5, 0.7, float("nan"), 0.9])
+    mean, sem, n = mean_sem([0.5, 0.7, float("nan"), 0.9])
     assert (mean, n) == (pytest.approx(0.7), 3)
     assert sem == pytest.approx(np.std([0.5, 0.7, 0.9], ddof=1) / math.sqrt(3))
-    one = report.mean_sem(iter([0.25]))  # any iterable
+    one = mean_sem(iter([0.25]))  # any iterable
     assert one[0] == 0.25 and math.isnan(one[1]) and one[2] == 1
-    none = report.mean_sem([])
+    none = mean_sem([])
     assert math.isnan(none[0]) and none[2] == 0
 
 
 def test_format_mean_sem():
-    fmt = report.format_mean_sem
+    fmt = format_mean_sem
     assert fmt(0.91234, 0.0142, 5) == "0.912 ± 0.014 (n=5)"
     assert fmt(0.9, math.nan, 1) == "0.900 (n=1)"  # one seed: no spread
     assert fmt(math.nan, math.nan, 0) == "-" and fmt(0.5, 0.1, 0) == "-"
@@ -66,34 +81,34 @@ def test_format_mean_sem():
 
 
 def test_markdown_table_and_number():
-    table = report.markdown_table(["a", "b"], [[1, "x"], [2.5, report.format_number(math.nan, 2)]])
+    table = markdown_table(["a", "b"], [[1, "x"], [2.5, format_number(math.nan, 2)]])
     assert table == "| a | b |\n|---|---|\n| 1 | x |\n| 2.5 | - |\n"
-    assert report.format_number(0.12345, 3) == "0.123"
+    assert format_number(0.12345, 3) == "0.123"
 
 
 def test_write_csv(tmp_path):
     rows = [{"a": 1, "b": 0.1 + 0.2, "c": math.nan}, {"a": 2, "d": [1, 2]}]
-    path = report.write_csv(tmp_path / "sub" / "plain.csv", rows)
+    path = write_csv(tmp_path / "sub" / "plain.csv", rows)
     assert path == tmp_path / "sub" / "plain.csv"
     # Every key, in order of appearance; values as Python writes them
     assert path.read_text().splitlines() == ["a,b,c,d", "1,0.30000000000000004,nan,", "2,,,\"[1, 2]\""]
-    compact = report.write_csv(str(tmp_path / "compact.csv"), rows, digits=6)
+    compact = write_csv(str(tmp_path / "compact.csv"), rows, digits=6)
     assert open(compact).read().splitlines() == ["a,b,c,d", "1,0.3,,", "2,,,1 2"]
-    chosen = report.write_csv(tmp_path / "chosen.csv", rows, ["d", "a"])
+    chosen = write_csv(tmp_path / "chosen.csv", rows, ["d", "a"])
     assert chosen.read_text().splitlines()[0] == "d,a"
-    assert report.write_csv(tmp_path / "empty.csv", []).read_bytes() == b"\r\n"  # an empty header
+    assert write_csv(tmp_path / "empty.csv", []).read_bytes() == b"\r\n"  # an empty header
 
 
 def test_final_table_and_its_text():
     runs = [make_run(np.ones(1200)), make_run(np.r_[np.ones(200), np.zeros(1000)], seed=1),
             make_run(np.ones(10), finished=False, seed=2), make_run(np.ones(1000), variant="lstm")]
-    table = report.final_table(runs)
+    table = final_table(runs)
     assert [row["variant"] for row in table] == ["remaster", "lstm"]  # the registered order
     mean, sem, n = table[0][1]
     assert (mean, n) == (0.5, 2) and sem == pytest.approx(0.5)  # the unfinished run does not count
-    text = report.format_table(table)
+    text = format_table(table)
     assert "| ReMASTER | 0.500 ± 0.500 (2) |" in text and "| LSTM | 1.000 (1) |" in text
-    assert report.final_table_rows(table)[1] == {"variant": "lstm", "phase1_mean": 1.0,
+    assert final_table_rows(table)[1] == {"variant": "lstm", "phase1_mean": 1.0,
                                                  "phase1_sem": table[1][1][1], "phase1_n": 1}
 
 
@@ -101,9 +116,9 @@ def test_final_table_and_its_text():
 # ----- the claims' tests --------------------------------------------------------------------------
 def test_rank_test_is_the_exact_two_sided_mann_whitney():
     # 4 against 4, completely separated: 2 of the C(8, 4) = 70 orderings are as extreme
-    assert report.rank_test([0.9, 0.95, 0.97, 0.99], [0.1, 0.2, 0.3, 0.4]) == pytest.approx(2 / 70)
-    assert report.rank_test([0.9], [0.1, 0.2, 0.3, 0.4]) == pytest.approx(2 / 5)
-    assert report.rank_test([], [0.5]) is None
+    assert rank_test([0.9, 0.95, 0.97, 0.99], [0.1, 0.2, 0.3, 0.4]) == pytest.approx(2 / 70)
+    assert rank_test([0.9], [0.1, 0.2, 0.3, 0.4]) == pytest.approx(2 / 5)
+    assert rank_test([], [0.5]) is None
 
 
 def test_paired_test_is_the_paired_t_test():
@@ -112,20 +127,20 @@ def test_paired_test_is_the_paired_t_test():
     t = differences.mean() / (differences.std(ddof=1) / 2)
     from scipy.stats import t as student
 
-    assert report.paired_test(a, b) == pytest.approx(2 * student.sf(t, df=3))
-    assert report.paired_test([0.9], [0.1]) is None  # one pair: nothing to test
-    assert report.paired_test([0.5, 0.6], [0.4, 0.5]) is None  # every difference the same: no spread
+    assert paired_test(a, b) == pytest.approx(2 * student.sf(t, df=3))
+    assert paired_test([0.9], [0.1]) is None  # one pair: nothing to test
+    assert paired_test([0.5, 0.6], [0.4, 0.5]) is None  # every difference the same: no spread
     with pytest.raises(ValueError, match="as many values"):
-        report.paired_test([0.5, 0.6], [0.4])
+        paired_test([0.5, 0.6], [0.4])
 
 
 def test_difference_verdict():
-    assert report.difference_verdict(True, 4, [0.029]) == "yes (p = 0.029; n=4)"
-    assert report.difference_verdict(True, 6, [0.01, 0.002]) == "yes (p = 0.01, 0.002)"
-    assert report.difference_verdict(True, 4, [0.029, 0.2]) == "not shown (p = 0.029, 0.2; n=4)"
-    assert report.difference_verdict(True, 1, [None]) == "not shown (n=1)"  # untestable
-    assert report.difference_verdict(True, 1, [0.01, None]) == "not shown (p = 0.01, -; n=1)"
-    assert report.difference_verdict(False, 4, [0.029]) == "no (p = 0.029; n=4)"
+    assert difference_verdict(True, 4, [0.029]) == "yes (p = 0.029; n=4)"
+    assert difference_verdict(True, 6, [0.01, 0.002]) == "yes (p = 0.01, 0.002)"
+    assert difference_verdict(True, 4, [0.029, 0.2]) == "not shown (p = 0.029, 0.2; n=4)"
+    assert difference_verdict(True, 1, [None]) == "not shown (n=1)"  # untestable
+    assert difference_verdict(True, 1, [0.01, None]) == "not shown (p = 0.01, -; n=1)"
+    assert difference_verdict(False, 4, [0.029]) == "no (p = 0.029; n=4)"
 
 
 def multi_phase_run(variant, seed, finals, early=None):
@@ -136,7 +151,7 @@ def multi_phase_run(variant, seed, finals, early=None):
         phase: np.r_[np.arange(3000) < round((early or finals)[phase] * 3000), np.arange(1000) < round(final * 1000)]
         for phase, final in finals.items()
     }
-    return report.RunData(variant, seed, Path("/nonexistent"), PAPER_PROTOCOL,
+    return RunData(variant, seed, Path("/nonexistent"), PAPER_PROTOCOL,
                           {phase: values.astype(int) for phase, values in success.items()}, frozenset(success),
                           {phase: 0 for phase in success})
 
@@ -146,8 +161,7 @@ def test_claims_rows_test_the_claimed_differences(tmp_path):
             for s in range(4)]
     runs += [multi_phase_run("remaster-det", s, {1: 0.9, 2: 0.3 + s / 10, 3: 0.96 + s / 100}) for s in range(4)]
     runs += [multi_phase_run("lstm", 0, {1: 0.999, 2: 0.8, 3: 0.4})]
-    page = report.PaperResults(runs, tmp_path, tmp_path / "page.md", {}, report.learning_speed_rows(runs), [])
-    claims = report.claims_rows(page)
+    claims = claims_rows(runs, learning_speed_rows(runs))
 
     def verdict_of(start):
         (row,) = [row for row in claims if row[0].startswith(start)]
@@ -160,20 +174,20 @@ def test_claims_rows_test_the_claimed_differences(tmp_path):
     assert verdict_of("Phase 3: ReMASTER's final").startswith("no (p = 0.029, ")  # ReMASTER-det. above
     assert verdict_of("The LSTM's success falls") == "not shown (n=1)"
     scratch = [0.1 + s / 50 for s in range(4)]
-    assert verdict_of("Phase 2 relearned") == f"yes (p = {report.paired_test([0.6] * 4, scratch):.2g}; n=4)"
+    assert verdict_of("Phase 2 relearned") == f"yes (p = {paired_test([0.6] * 4, scratch):.2g}; n=4)"
 
 
 # ----- the page's metrics ------------------------------------------------------------------------
 def test_episodes_to_learn():
     success = np.r_[np.zeros(150), np.ones(200)]
     # the 100-episode rate first reaches 0.8 when 80 of the last 100 are successes: episode 230
-    assert report.episodes_to_learn(success) == 230
-    assert math.isnan(report.episodes_to_learn(np.zeros(500)))
-    assert math.isnan(report.episodes_to_learn(np.ones(50)))  # no full window yet
+    assert episodes_to_learn(success) == 230
+    assert math.isnan(episodes_to_learn(np.zeros(500)))
+    assert math.isnan(episodes_to_learn(np.ones(50)))  # no full window yet
 
 
 def test_learning_speed_rows():
-    rows = report.learning_speed_rows([make_run(np.r_[np.zeros(150), np.ones(3850)]),
+    rows = learning_speed_rows([make_run(np.r_[np.zeros(150), np.ones(3850)]),
                                        make_run(np.ones(10), finished=False)])
     assert len(rows) == 1  # finished phases only
     assert rows[0]["episodes_to_learned"] == 230
@@ -185,38 +199,38 @@ def test_learning_speed_rows():
 def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     assert run_experiment("remaster", 0, root, protocol=TINY_PROTOCOL, overrides=TINY).status == "finished"
-    return report.load_runs(root)[0]
+    return load_runs(root)[0]
 
 
 def test_runs_and_their_metrics(tiny_run):
     run = tiny_run
-    assert run.finished_phases == {1, 2, 3} and report.not_paper_settings(run) is not None  # a tiny protocol
+    assert run.finished_phases == {1, 2, 3} and not_paper_settings(run) is not None  # a tiny protocol
     log = read_episode_log(run.run_dir / "episodes.csv")
-    assert report.final_success_by_phase(log) == {p: run.final_success(p) for p in (1, 2, 3)}
-    times = report.run_time_rows([run])
+    assert final_success_by_phase(log) == {p: run.final_success(p) for p in (1, 2, 3)}
+    times = run_time_rows([run])
     assert [row["phase"] for row in times] == [1, 2, 3]
     assert sum(row["episodes"] for row in times) == len(log["phase"])
     assert sum(row["env_steps"] for row in times) == log["steps"].sum()
-    ranges = report.phase_step_ranges(run)
+    ranges = phase_step_ranges(run)
     assert ranges[1][0] == 0 and ranges[2][0] == ranges[1][1] and ranges[3][1] == log["timesteps"].max()
 
 
 def test_training_diagnostics_only_of_finished_phases(tiny_run):
     run = dataclasses.replace(tiny_run, finished_phases=frozenset({1}))  # as if phase 2 were running
     steps = np.arange(0, 1000, 4)
-    scalars = {tag: (steps, np.ones(len(steps))) for tag in report.DIAGNOSTIC_TAGS.values()}
-    rows = report.diagnostics_rows([run], {run.run_dir: scalars})
+    scalars = {tag: (steps, np.ones(len(steps))) for tag in DIAGNOSTIC_TAGS.values()}
+    rows = diagnostics_rows([run], {run.run_dir: scalars})
     assert [row["phase"] for row in rows] == [1]
     assert rows[0]["actor_loss"] == 1.0 and rows[0]["n_dumps"] > 0
-    assert report.diagnostics_rows([run], {}) == []  # no TensorBoard logs
+    assert diagnostics_rows([run], {}) == []  # no TensorBoard logs
 
 
 def test_clamp_table_rows(tmp_path):
     folder = tmp_path / "clamp_high"
     keys = ["fraction_first_is_target", "fraction_first_R", "fraction_first_G", "fraction_first_B",
             "fraction_first_none", "fraction_dwell_is_target"]
-    report.write_csv(folder / "clamp_summary.csv", [{"condition": "not clamped", "n_episodes": 4}
+    write_csv(folder / "clamp_summary.csv", [{"condition": "not clamped", "n_episodes": 4}
                                                     | {key: 0.25 for key in keys}])
-    assert report.clamp_table_rows({"high": folder}) == [["high", "not clamped", "4"] + ["0.25"] * 6]
+    assert clamp_table_rows({"high": folder}) == [["high", "not clamped", "4"] + ["0.25"] * 6]
     with open(folder / "clamp_summary.csv", newline="") as file:
         assert next(csv.DictReader(file))["condition"] == "not clamped"

@@ -10,12 +10,12 @@ import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_remaster.experiments import get_variant, make_protocol, read_episode_log, run_experiment
-from sb3_remaster.experiments.checkpoint import COLLECTION_FILE, Checkpoints, CheckpointState
-from sb3_remaster.experiments.overrides import resolve_settings
-from sb3_remaster.experiments.protocol import Protocol
-from sb3_remaster.experiments.run_dir import CSV_COLUMNS, REPLAY_DEFAULTS, RunDir
-from sb3_remaster.experiments.runner import make_config
+from remaster_lab.experiments.checkpoint import COLLECTION_FILE, Checkpoints, CheckpointState
+from remaster_lab.experiments.overrides import resolve_settings
+from remaster_lab.experiments.protocol import Protocol, make_protocol
+from remaster_lab.experiments.run_dir import CSV_COLUMNS, REPLAY_DEFAULTS, RunDir, read_episode_log
+from remaster_lab.experiments.runner import make_config, run_experiment
+from remaster_lab.experiments.variants import get_variant
 from sb3_remaster.remaster import ReMASTER
 
 TINY = {
@@ -106,7 +106,7 @@ def test_a_run_stopped_and_resumed_writes_the_uninterrupted_episode_log(tmp_path
         if result.status == "finished":
             break
         assert result.status == "interrupted" and len(sessions) <= len(stops)
-        state = RunDir(result.run_dir).checkpoints.latest()
+        state = Checkpoints(RunDir(result.run_dir).checkpoint_dir).latest()
         assert state is not None and state.collection
         assert state.num_timesteps == result.timesteps
         # the checkpoint comes at the rollout boundary after the signal: at most train_freq steps later
@@ -141,7 +141,7 @@ def test_an_lstm_run_on_the_kernels_stopped_and_resumed_is_the_same_run(tmp_path
     assert any(key.startswith("core.lstm") for key in theirs)
     assert all(th.equal(ours[key], theirs[key]) for key in theirs)
     model = ReMASTER.load(RunDir(second.run_dir).final_model)
-    assert model.policy.hand_backward and model.policy.core.kernels is None
+    assert model.policy.hand_backward and model.policy.backend.name == "cpu-kernels"
 
 
 def test_a_checkpoint_without_collection_state_resumes_as_before(tmp_path, uninterrupted):
@@ -289,7 +289,7 @@ def test_stop_when_stops_the_run_resumably_and_sees_the_phase_so_far(tmp_path, u
     )
     assert first.status == "stopped"
     assert seen[:4] == [(1, 1), (1, 2), (1, 3), (1, 4)]
-    state = RunDir(first.run_dir).checkpoints.latest()
+    state = Checkpoints(RunDir(first.run_dir).checkpoint_dir).latest()
     assert state is not None and state.collection and state.phase_episodes >= 4
     # Resumed, the condition is shown the whole phase so far, not only the episodes after the resume
     seen.clear()

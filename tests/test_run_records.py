@@ -6,9 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from sb3_remaster.experiments import make_protocol, run_experiment
-from sb3_remaster.experiments.provenance import provenance
-from sb3_remaster.experiments.run_dir import CHECKPOINT_ROOT_ENV, RunDir
+from remaster_lab.experiments.protocol import make_protocol
+from remaster_lab.experiments.provenance import provenance
+from remaster_lab.experiments.run_dir import CHECKPOINT_ROOT_ENV, RunDir
+from remaster_lab.experiments.runner import run_experiment
 
 TINY = {
     "policy.level_sizes": [8, 4],
@@ -126,8 +127,8 @@ def test_a_log_that_disagrees_with_the_checkpoint_is_never_overwritten(tmp_path,
 def test_a_run_of_the_old_default_replay_is_never_continued_with_the_new(tmp_path):
     import inspect
 
+    from remaster_lab.experiments.run_dir import CURRENT_REPLAY_DEFAULTS, REPLAY_DEFAULTS, config_value
     from sb3_remaster import ReMASTER, SequenceReplayBuffer
-    from sb3_remaster.experiments.run_dir import CURRENT_REPLAY_DEFAULTS, REPLAY_DEFAULTS, config_value
 
     # the current entry is what ReMASTER and its buffer default to
     current = REPLAY_DEFAULTS[CURRENT_REPLAY_DEFAULTS]

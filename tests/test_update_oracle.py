@@ -1,8 +1,9 @@
 """
-Oracle tests of the ReMASTER update (issue 13, item 6).
+Oracle tests of the ReMASTER update.
 
 Everything the update computes is recomputed here by a plain, loop-per-window implementation
-written from the equations (``shared/spec/original-code.md`` 2.1, 2.2, 3.3-3.5, and the docstrings
+written from the equations (the paper's and the authors' code's: the networks, targets, losses and
+optimiser, and the docstrings
 of ``ReMASTER``, ``ReMASTERPolicy``, ``MTSRNN``, ``LSTMCore`` and ``RMSpropTF``), with no helper of
 the package: the MTSRNN and LSTM steps, the heads, the passes A and B, the importance ratio, the
 per-level TD errors, the critic and actor targets, both losses, their gradients (autograd on the
@@ -31,7 +32,7 @@ ALGORITHM = ReMASTER
 OBS_DIM, ACTION_DIM, SEQ_LEN, N_SEQ = 5, 2, 5, 4
 MTSRNN_SIZES, MTSRNN_TAUS, LSTM_SIZE = (6, 4), (2.0, 8.0), 5
 
-# The paper's settings as the original runs them (spec 0, 3.3-3.5): the oracle's own copy
+# The paper's settings as the authors' code runs them (its targets, loss scales and optimiser): the oracle's own copy
 PAPER = dict(
     discount_k=0.16,
     rho_max=16.0,
@@ -220,7 +221,7 @@ def window(data, b):
 
 
 def oracle_targets(P, cfg, data, noise=None):
-    """Per window and position, as the original's numpy loop (spec 3.3), with pass A over the
+    """Per window and position, as the original's numpy loop (the authors' code's targets), with pass A over the
     window and pass B over its first observation and then the next observations, both from the
     window's initial state (the package's documented pass B); noise columns: A then B. With
     ``pass_b_from_stored_state`` (the original's pass B), windows flagged ``stored_next_start``
@@ -270,7 +271,7 @@ def oracle_targets(P, cfg, data, noise=None):
 
 
 def trained_names(P):
-    # The LSTM's input-side bias is frozen (TF's cell has one bias vector, spec 2.2)
+    # The LSTM's input-side bias is frozen (TF's cell has one bias vector, as the authors' LSTM)
     return [name for name in P if name != "core.lstm.bias_ih_l0"]
 
 

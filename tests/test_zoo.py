@@ -1,4 +1,4 @@
-"""ReMASTER in rl_zoo3 (sb3_remaster.zoo) and the noise schedules in env steps or of the progress (issue 15)."""
+"""ReMASTER in rl_zoo3 (sb3_remaster.zoo) and the noise schedules in env steps or of the progress."""
 
 import inspect
 import math
@@ -14,6 +14,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_remaster import ReMASTER
+from sb3_remaster.zoo import DEFAULT_CONF_FILE
 
 # Small and fast; no updates unless a test asks for them
 SMALL = dict(learning_starts=10_000, buffer_size=2000, sequence_length=8, batch_size=4)
@@ -249,10 +250,10 @@ def test_sampler_gives_valid_remaster_arguments():
 def hyperparams_entries():
     import yaml  # with rl_zoo3, in the test extra
 
-    return yaml.safe_load((REPO / "hyperparams" / "remaster.yml").read_text())
+    return yaml.safe_load(DEFAULT_CONF_FILE.read_text())
 
 
-# Keys of hyperparams/remaster.yml that rl_zoo3 takes out before it builds the model
+# Keys of remaster.yml (sb3_remaster/zoo) that rl_zoo3 takes out before it builds the model
 # (ExperimentManager._preprocess_hyperparams); policy and policy_kwargs go to the model
 ZOO_ONLY_KEYS = {"n_timesteps", "n_envs", "normalize", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback",
                  "monitor_kwargs", "env_kwargs"}  # fmt: skip
@@ -301,7 +302,7 @@ def test_zoo_train_and_enjoy(tmp_path):
         train, check=False, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    assert f"Loading hyperparameters from: {REPO / 'hyperparams' / 'remaster.yml'}" in result.stdout
+    assert f"Loading hyperparameters from: {DEFAULT_CONF_FILE}" in result.stdout
     run = tmp_path / "remaster" / "PendulumNoVel-v1_1"
     assert (run / "PendulumNoVel-v1.zip").is_file()  # the zoo's model file
     assert (run / "PendulumNoVel-v1" / "vecnormalize.pkl").is_file() and (run / "best_model.zip").is_file()

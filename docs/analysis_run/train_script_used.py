@@ -7,7 +7,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 import sb3_remaster  # noqa
 from sb3_remaster import ReMASTER
-from sb3_remaster.analysis import RecordEpisodesCallback
+from remaster_lab.analysis.recording import RecordEpisodesCallback
 
 th.set_num_threads(1)
 out = sys.argv[1]; episodes = int(sys.argv[2]); every = int(sys.argv[3]); seed = int(sys.argv[4]) if len(sys.argv) > 4 else 0

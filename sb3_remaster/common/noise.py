@@ -1,20 +1,43 @@
-"""Exploration noise of ReMASTER: an annealed, clipped Ornstein-Uhlenbeck process per env."""
+"""Exploration noise of ReMASTER: an annealed, clipped Ornstein-Uhlenbeck process per env, and its step."""
 
 import math
+from typing import Any, NamedTuple
 
 import numpy as np
 
 
+def gaussian_log_prob(deviation: Any, std: float) -> Any:
+    """
+    Log-density of a diagonal Gaussian with equal std, summed over the last axis, without the
+    constant -log(sqrt(2 pi)) per dimension (it cancels in the importance ratio). Works on numpy
+    arrays and tensors.
+
+    :param deviation: action minus mean, (..., action_dim)
+    :param std: the std of every dimension
+    :return: (...,)
+    """
+    return (-0.5 * (deviation / std) ** 2).sum(-1) - deviation.shape[-1] * math.log(std)
+
+
+class Exploration(NamedTuple):
+    """One exploration step on the policy's means (``AnnealedOUNoise.step``)."""
+
+    action: np.ndarray  # (n_envs, action_dim): the executed action, unscaled to the action bounds
+    scaled_action: np.ndarray  # (n_envs, action_dim): mean + noise in [-1, 1] units (stored)
+    log_prob: np.ndarray  # (n_envs,): its log-density under the behaviour policy (``gaussian_log_prob``)
+    out_of_bounds: int  # components of ``scaled_action`` outside [-1, 1]
+
+
 class AnnealedOUNoise:
     """
-    Ornstein-Uhlenbeck action noise as in the original code (spec 5.1), one process per env and
-    action dimension. At an episode start the noise is drawn i.i.d. ``N(0, scale^2)``; afterwards::
+    Ornstein-Uhlenbeck action noise as in the authors' code, one process per env and action
+    dimension. At an episode start the noise is drawn i.i.d. ``N(0, scale^2)``; afterwards::
 
         n <- clip((1 - theta) n + scale * sqrt(2 theta) * xi, -clip * scale, clip * scale)
 
-    ``scale`` (the paper's e, in action units) is set by the caller each step from its schedule.
-    ReMASTER on the CPU kernels runs the same step compiled, on this object's generator and noise
-    (``kernels.ou_exploration_kernel``; tests/test_remaster.py holds the two to the same bits).
+    ``scale`` (the paper's e, in action units) is given by the caller each step from its schedule.
+    ``step`` is a whole exploration step (the noise, the executed action, its behaviour density),
+    in numpy or as one compiled call (``kernels.ou_exploration_kernel``), bit for bit the same.
 
     :param n_envs: Number of parallel environments.
     :param action_dim: Number of action dimensions.
@@ -44,3 +67,62 @@ class AnnealedOUNoise:
         np.clip(stepped, -self.clip * scale, self.clip * scale, out=stepped)
         self.noise = np.where(episode_starts[:, None], scale * xi, stepped)
         return self.noise
+
+    def step(
+        self,
+        means: np.ndarray,
+        episode_starts: np.ndarray,
+        scale: float,
+        std: float,
+        low: np.ndarray,
+        high: np.ndarray,
+        compiled: bool = False,
+    ) -> Exploration:
+        """
+        One exploration step: the OU step, the executed action ``means + noise``, its log-density
+        under the behaviour policy (a Gaussian of std ``std`` around the means) and the action
+        unscaled to the bounds as ``BasePolicy.unscale_action`` does.
+
+        :param means: (n_envs, action_dim) the policy's means, float64.
+        :param episode_starts: (n_envs,) bool, True where the process restarts.
+        :param scale: The current OU amplitude e.
+        :param std: The behaviour policy's std (e plus a small epsilon).
+        :param low: The action space's low bound (action_dim,). :param high: Its high bound.
+        :param compiled: One compiled call (the backend's ``compiled_exploration``) instead of numpy.
+        """
+        if compiled and np.ndim(low) == 1:
+            return self._compiled_step(means, episode_starts, scale, std, low, high)
+        noise = self(scale, episode_starts)
+        scaled = means + noise
+        action = low + (0.5 * (scaled + 1.0) * (high - low))  # BasePolicy.unscale_action
+        out_of_bounds = int(np.count_nonzero(np.abs(scaled) > 1.0))
+        return Exploration(action, scaled, gaussian_log_prob(noise, std), out_of_bounds)
+
+    def _compiled_step(
+        self, means: np.ndarray, episode_starts: np.ndarray, scale: float, std: float, low: np.ndarray, high: np.ndarray
+    ) -> Exploration:
+        from sb3_remaster.common.kernels import ou_exploration_kernel
+
+        coefs = np.array(
+            [
+                1.0 - self.theta,
+                scale * math.sqrt(2.0 * self.theta),
+                self.clip * scale,
+                scale,
+                std,
+                low.shape[0] * math.log(std),
+            ]
+        )
+        xi = self.rng.standard_normal(self.noise.shape)
+        # Fresh outputs every step: the caller keeps the actions, the process the noise; high - low
+        # in the space's dtype, as unscale_action subtracts them (float64 holds both exactly)
+        out, log_prob = np.empty((4, *xi.shape)), np.empty(xi.shape[0])
+        counts = np.zeros(2, dtype=np.int64)
+        span = (high - low).astype(np.float64)
+        ou_exploration_kernel(
+            means, xi, self.noise, episode_starts, coefs, low.astype(np.float64), span, out, log_prob, counts
+        )
+        if xi.shape[1] > 2:  # gaussian_log_prob's sum of the terms: numpy's summation order
+            log_prob = out[2].sum(-1) - coefs[5]
+        self.noise = out[0]
+        return Exploration(out[3], out[1], log_prob, int(counts[0]))

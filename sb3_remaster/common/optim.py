@@ -7,8 +7,9 @@ import torch as th
 
 class RMSpropTF(th.optim.Optimizer):
     """
-    RMSProp with TF1's conventions (spec 3.5): the mean square starts at ``initial_square_avg`` = 1
-    (not 0, which damps the first few hundred steps) and epsilon is added inside the square root::
+    RMSProp with TF1's conventions (as the authors' code's optimiser): the mean square starts at
+    ``initial_square_avg`` = 1 (not 0, which damps the first few hundred steps) and epsilon is
+    added inside the square root::
 
         ms <- alpha * ms + (1 - alpha) * g^2;   param <- param - lr * g / sqrt(ms + eps)
 

@@ -1,6 +1,6 @@
 """Typed containers passed between the recurrent pieces of ReMASTER."""
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -56,6 +56,8 @@ class ReplayOutputs(NamedTuple):
     training_outputs: tuple[th.Tensor, ...] | None  # per level (seq_len, n_seq, size_l): the training pass
     training_values: th.Tensor | None = None  # (n_levels, seq_len, n_seq): the training pass's values
     training_means: th.Tensor | None = None  # (seq_len, n_seq, action_dim): and its means
+    #: What the backend keeps of the training pass for its backward (``WindowPass.saved``), or None
+    training_saved: Any = None
 
 
 class UpdateStats(NamedTuple):

@@ -533,7 +533,7 @@ class SequentialTargetsEnv(gymnasium.Env):
         x, y = self._x, self._y
         tx, ty = self._tx, self._ty
         deltas = (tx[0] - x, ty[0] - y, tx[1] - x, ty[1] - y, tx[2] - x, ty[2] - y)
-        d_sq = tuple(deltas[2 * i] ** 2 + deltas[2 * i + 1] ** 2 for i in range(3))
+        d_sq = (deltas[0] ** 2 + deltas[1] ** 2, deltas[2] ** 2 + deltas[3] ** 2, deltas[4] ** 2 + deltas[5] ** 2)
         return self._make_obs(x, y, self._cos, self._sin, d_sq, deltas, reward)
 
     def _make_obs(

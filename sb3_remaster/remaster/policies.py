@@ -9,10 +9,10 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
-from torch.nn import functional as F
 
+from sb3_remaster.common.backends import CoreBackend, WindowPass, make_backend
 from sb3_remaster.common.optim import RMSpropTF
-from sb3_remaster.common.recurrent_cores import MTSRNN, LSTMCore, RecurrentCore
+from sb3_remaster.common.recurrent_cores import MTSRNN, LSTMCore, RecurrentCore, parameters_replaced_after_load
 from sb3_remaster.common.type_aliases import ReplayOutputs, RNNState
 
 RNN_TYPES = ("mtsrnn", "lstm")
@@ -25,7 +25,7 @@ class ReMASTERPolicy(BasePolicy):
     the lowest level. The action std is not learned: it is the algorithm's annealed exploration
     scale (``action_std``).
 
-    Two optimisers, both over **all** parameters as in the original code (spec 3.5): the critic
+    Two optimisers, both over **all** parameters as in the authors' code: the critic
     loss trains the core and the value heads, the actor loss the core and the policy head; each
     keeps its own RMSProp statistics.
 
@@ -43,15 +43,14 @@ class ReMASTERPolicy(BasePolicy):
     :param optimizer_class: Optimiser of both losses. Default: ``RMSpropTF``, TF1's RMSProp (mean
         square starts at 1) on PyTorch's multi-tensor kernels.
     :param optimizer_kwargs: Extra arguments of the optimiser. Default ``alpha=0.99, eps=1e-10``.
-    :param fast_backward: Differentiate the recurrence by hand in updates where the core can
-        (``RecurrentCore.has_sequence_gradients``: the MTSRNN, and the LSTM on the CPU kernels; same
-        gradients as autograd, faster); False uses autograd, the reference.
-    :param cpu_kernels: Run the core's no-grad passes over windows (the replay passes) and its
-        hand-written backward, and the core's acting step, through compiled CPU kernels (numba,
-        ``sb3_remaster.common.kernels``; compiled on first use and cached on disk): None (default)
-        whenever the policy is on the CPU, True always (an error off the CPU), False never (PyTorch
-        throughout: the reference, and the path on CUDA). The LSTM's acting step stays in PyTorch,
-        and its hand-written backward exists only as the kernel (without it: autograd).
+    :param fast_backward: Differentiate the recurrence by hand in updates where the backend can
+        (``CoreBackend.has_sequence_gradients``: the MTSRNN on either backend, the LSTM on the CPU
+        kernels; the same gradients as autograd, faster); False uses autograd through the core.
+    :param cpu_kernels: The core's backend (``sb3_remaster.common.backends.make_backend``): its
+        replay passes, hand-written backward and acting step on compiled CPU kernels (numba,
+        ``sb3_remaster.common.kernels``; compiled on first use and cached on disk) or in PyTorch.
+        None (default): the kernels whenever the policy is on the CPU; True: always (an error off
+        the CPU); False: PyTorch throughout (the reference, and the path on CUDA).
     :param normalize_images: Unused (observations are vectors); kept for SB3's ``BasePolicy.load``.
     """
 
@@ -94,18 +93,10 @@ class ReMASTERPolicy(BasePolicy):
         self.noise_std = noise_std
         self.lr_schedule = lr_schedule
         self.fast_backward = fast_backward
-        if cpu_kernels not in (None, True, False):
-            raise ValueError(f"cpu_kernels must be None (on the CPU), True or False, got {cpu_kernels!r}")
         self.cpu_kernels = cpu_kernels
         #: Std of the Gaussian exploration in stochastic ``predict``; the algorithm keeps it on schedule.
         self.action_std = 0.0
         self._build(lr_schedule)
-
-    @property
-    def backend(self) -> str:
-        """Where the core's passes and backward run: ``"cpu-kernels"`` (compiled, ``cpu_kernels``) or ``"pytorch"``."""
-        on_cpu = self.device.type == "cpu"
-        return "cpu-kernels" if (on_cpu if self.cpu_kernels is None else self.cpu_kernels) else "pytorch"
 
     def _build(self, lr_schedule: Schedule) -> None:
         input_dim = int(np.prod(self.observation_space.shape))
@@ -127,12 +118,11 @@ class ReMASTERPolicy(BasePolicy):
             if self.noise_std not in (None, 0, 0.0, (0.0,), [0.0]):
                 raise ValueError(f"rnn_type='lstm' has no neuronal noise: noise_std must be 0, got {self.noise_std}")
             self.core = LSTMCore(input_dim, hidden_size=sizes[0], timescale=taus[0])
-        self.core.kernels = self.cpu_kernels
         self.value_heads = nn.ModuleList(nn.Linear(size, 1) for size in self.core.level_sizes)
         self.action_head = nn.Linear(self.core.level_sizes[0], action_dim)
         with th.no_grad():
             for head in (*self.value_heads, self.action_head):
-                if self.rnn_type == "mtsrnn":  # U(+-0.05) in the original, zeros for its LSTM (spec 2.1, 2.2)
+                if self.rnn_type == "mtsrnn":  # U(+-0.05) in the authors' code, zeros for its LSTM
                     nn.init.uniform_(head.weight, -0.05, 0.05)
                     nn.init.uniform_(head.bias, -0.05, 0.05)
                 else:
@@ -140,6 +130,10 @@ class ReMASTERPolicy(BasePolicy):
                     head.bias.zero_()
         self.critic_optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
         self.actor_optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        #: Where the core's computations run, chosen here and on every move (``_apply``)
+        self.backend: CoreBackend = make_backend(self.core, self.action_head.weight.device, self.cpu_kernels)
+        self._parameter_list_cache = self._make_parameter_list()
+        self.register_load_state_dict_post_hook(parameters_replaced_after_load)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -260,26 +254,47 @@ class ReMASTERPolicy(BasePolicy):
         x = self.flatten_observations(th.cat(blocks, dim=1))  # (seq_len + 1, n_blocks * n_seq, obs_dim)
         block_states = [initial_states, states_b, initial_states][: len(blocks)]
         state = tuple(th.cat(parts, dim=0) for parts in zip(*block_states))
-        level_outputs, _ = self.core(x, state, noise=noise)
+        window = self.backend.replay(x, state, noise=noise)
+        level_outputs = window.outputs
         values_all, means_all = self.heads(level_outputs)  # every block at once (cheaper than slices)
         next_values = values_all[:, 1:, n_seq : 2 * n_seq]
         if next_start_states is not None:  # V(s_t+1) at step t of a pass started after the first step
             stored = next_start_stored.view(1, 1, n_seq)
             next_values = th.where(stored, values_all[:, :-1, n_seq : 2 * n_seq], next_values)
         training = None if not with_training_pass else slice(0, n_seq) if shared else slice(2 * n_seq, None)
+        training_pass = None if training is None else window.block(slice(0, -1), training)
         return ReplayOutputs(
             values=values_all[:, :-1, :n_seq],
             next_values=next_values,
             means=means_all[:-1, :n_seq],
-            training_outputs=None if training is None else tuple(output[:-1, training] for output in level_outputs),
+            training_outputs=None if training_pass is None else training_pass.outputs,
             training_values=None if training is None else values_all[:, :-1, training],
             training_means=None if training is None else means_all[:-1, training],
+            training_saved=None if training_pass is None else training_pass.saved,
+        )
+
+    @th.no_grad()
+    def training_pass(
+        self, observations: th.Tensor, state: RNNState, noise: Sequence[th.Tensor | None] | None = None
+    ) -> dict[str, Any]:
+        """
+        The training pass alone, without gradient, for an update whose replay passes ran on another
+        network (a target network): the ``training_*`` fields of ``ReplayOutputs``.
+
+        :param observations: (seq_len, n_seq, *obs_shape)
+        :param state: The windows' initial states.
+        :param noise: Optional standard-normal neuronal noise per level, (seq_len, n_seq, size_l).
+        """
+        window = self.backend.replay(self.flatten_observations(observations), state, noise=noise)
+        values, means = self.heads(window.outputs)
+        return dict(
+            training_outputs=window.outputs, training_values=values, training_means=means, training_saved=window.saved
         )
 
     @property
     def hand_backward(self) -> bool:
-        """Whether updates differentiate the recurrence by hand (``fast_backward`` and a core that can)."""
-        return self.fast_backward and self.core.has_sequence_gradients
+        """Whether updates differentiate the recurrence by hand (``fast_backward`` and a backend that can)."""
+        return self.fast_backward and self.backend.has_sequence_gradients
 
     def loss_gradients(
         self,
@@ -319,9 +334,11 @@ class ReMASTERPolicy(BasePolicy):
             ]
             return [loss.detach() for loss in losses], grads
 
+        saved = None
         with th.no_grad():
             if level_outputs is None:
-                level_outputs, _ = self.core(self.flatten_observations(observations), state, noise=noise)
+                window = self.backend.replay(self.flatten_observations(observations), state, noise=noise)
+                level_outputs, saved = window.outputs, window.saved
             values, means = self.heads(level_outputs)
         # Autograd through the losses only, from the heads' outputs on
         values.requires_grad_()
@@ -334,7 +351,9 @@ class ReMASTERPolicy(BasePolicy):
             )
             value_grads.append(value_grad)
             mean_grads.append(mean_grad)
-        grads = self.gradients_from_heads(observations, state, level_outputs, means.detach(), value_grads, mean_grads)
+        grads = self.gradients_from_heads(
+            observations, state, level_outputs, means.detach(), value_grads, mean_grads, saved=saved
+        )
         return [loss.detach() for loss in losses], grads
 
     @th.no_grad()
@@ -346,12 +365,13 @@ class ReMASTERPolicy(BasePolicy):
         means: th.Tensor,
         value_grads: Sequence[th.Tensor | None],
         mean_grads: Sequence[th.Tensor | None],
+        saved: Any = None,
     ) -> list[list[th.Tensor | None]]:
         """
         The parameter gradients of K losses of a training pass from their gradients with respect
         to the heads' outputs, all by hand (``hand_backward`` only): through the heads in closed
         form (the value heads are linear, the mean ``tanh`` of a linear map), then through the
-        recurrence by the core's ``sequence_gradients``. ``loss_gradients`` gets the heads'
+        recurrence by the backend's ``sequence_gradients``. ``loss_gradients`` gets the heads'
         gradients from autograd; an algorithm that knows them in closed form calls this directly.
 
         :param observations: (seq_len, batch, *obs_shape) of the pass.
@@ -362,6 +382,7 @@ class ReMASTERPolicy(BasePolicy):
             loss does not depend on the values.
         :param mean_grads: Per loss, dLoss_k/dmeans (seq_len, batch, action_dim), or None where the
             loss does not depend on the means.
+        :param saved: What the backend kept of the pass (``ReplayOutputs.training_saved``), if any.
         :return: Per loss, the gradients in the order of ``trainable_parameters()`` (None where a
             parameter does not affect that loss).
         """
@@ -395,44 +416,115 @@ class ReMASTERPolicy(BasePolicy):
                 output_grads[0][k].view(rows, -1).addmm_(pre_grad, self.action_head.weight)
             head_grads.append(grads)
         x = self.flatten_observations(observations)
-        core_grads = self.core.sequence_gradients(x, state, level_outputs, output_grads)
+        window = WindowPass(tuple(level_outputs), (), saved)
+        core_grads = self.backend.sequence_gradients(x, state, window, output_grads)
         return [
             [grad for param, grad in zip(params, [*(g[k] for g in core_grads), *head_grads[k]]) if param.requires_grad]
             for k in range(n_losses)
         ]
+
+    def training_gradients(
+        self,
+        observations: th.Tensor,
+        state: RNNState,
+        head_gradients: Callable[
+            [th.Tensor, th.Tensor], tuple[Sequence[th.Tensor], Sequence[th.Tensor | None], Sequence[th.Tensor | None]]
+        ],
+        training: ReplayOutputs | None = None,
+        noise: Sequence[th.Tensor | None] | None = None,
+    ) -> tuple[list[th.Tensor], list[list[th.Tensor | None]]]:
+        """
+        The update's gradients of K losses from one training pass, given the losses' gradients with
+        respect to the heads' outputs in closed form (``head_gradients``). With ``hand_backward`` the
+        pass is the replay's training block (``training``) and everything after the heads is by hand
+        (``gradients_from_heads``); otherwise the pass runs again with gradient (with ``noise``, the
+        training block's noise) and autograd takes the heads' gradients back through the network.
+
+        :param observations: (seq_len, n_seq, *obs_shape)
+        :param state: The windows' initial states.
+        :param head_gradients: Maps the pass's (values, means) to the K losses and, per loss,
+            dLoss_k/dvalues and dLoss_k/dmeans (None where a loss does not depend on one).
+        :param training: The replay with its training pass (``replay(..., with_training_pass=True)``
+            or ``training_pass``); needed with ``hand_backward``.
+        :param noise: The training pass's standard-normal neuronal noise per level (seq_len, n_seq, size_l).
+        :return: The K losses and, per loss, the gradients in the order of ``trainable_parameters()``.
+        """
+        if self.hand_backward:
+            if training is None or training.training_outputs is None:
+                raise ValueError("hand_backward needs the replay's training pass (training=...)")
+            values, means = training.training_values, training.training_means
+            losses, value_grads, mean_grads = head_gradients(values, means)
+            grads = self.gradients_from_heads(
+                observations, state, training.training_outputs, means, value_grads, mean_grads, training.training_saved
+            )
+            return list(losses), grads
+        params = self.trainable_parameters()
+        values, means, _ = self.forward_sequence(observations, state, noise=noise)
+        with th.no_grad():
+            losses, value_grads, mean_grads = head_gradients(values.detach(), means.detach())
+        grads = []
+        for k, (value_grad, mean_grad) in enumerate(zip(value_grads, mean_grads)):
+            outputs = [out for out, grad in ((values, value_grad), (means, mean_grad)) if grad is not None]
+            grad_outputs = [grad for grad in (value_grad, mean_grad) if grad is not None]
+            grads.append(
+                list(
+                    th.autograd.grad(
+                        outputs, params, grad_outputs, retain_graph=k < len(value_grads) - 1, allow_unused=True
+                    )
+                )
+            )
+        return list(losses), grads
 
     def trainable_parameters(self) -> list[th.nn.Parameter]:
         """The parameters both optimisers step (those with ``requires_grad``)."""
         return [p for p in self._parameter_list()[0] if p.requires_grad]
 
     def _parameter_list(self) -> tuple[list[th.nn.Parameter], bool]:
-        """
-        ``list(parameters())``, cached (walking the modules costs ~0.1 ms), and whether it is the
+        """``list(parameters())`` (walking the modules costs ~0.1 ms per call), and whether it is the
         core's parameters, then the value heads', then the action head's (``gradients_from_heads``
-        relies on it). Looked up again after ``_apply`` or ``load_state_dict``, which may replace
-        the Parameter objects (a Parameter assigned directly is not seen, as in ``MTSRNN._kernel_theta``).
-        """
-        cache = getattr(self, "_parameter_list_cache", None)
-        if cache is None:
-            params = list(self.parameters())
-            by_module = [*self.core.parameters(), *self.value_heads.parameters(), *self.action_head.parameters()]
-            in_order = len(params) == len(by_module) and all(a is b for a, b in zip(params, by_module))
-            cache = self._parameter_list_cache = (params, in_order)
-        return cache
+        relies on it); made again when the Parameters may have been replaced (``_parameters_replaced``)."""
+        return self._parameter_list_cache
+
+    def _make_parameter_list(self) -> tuple[list[th.nn.Parameter], bool]:
+        params = list(self.parameters())
+        by_module = [*self.core.parameters(), *self.value_heads.parameters(), *self.action_head.parameters()]
+        return params, len(params) == len(by_module) and all(a is b for a, b in zip(params, by_module))
+
+    def set_cpu_kernels(self, cpu_kernels: bool | None) -> None:
+        """Choose the backend again, as ``cpu_kernels`` at construction would (e.g. to time both on one model)."""
+        self.cpu_kernels = cpu_kernels
+        self._parameters_replaced()
+
+    def _parameters_replaced(self) -> None:
+        """After ``_apply`` (a move or a dtype change) or ``load_state_dict``: the Parameter objects
+        and their storage may be new, so the parameter list and the backend are made again (a
+        Parameter assigned by hand, ``core.input_weight = nn.Parameter(...)``, is not seen: load
+        weights with ``load_state_dict``)."""
+        self._parameter_list_cache = self._make_parameter_list()
+        self.backend = make_backend(self.core, self.action_head.weight.device, self.cpu_kernels)
 
     def _apply(self, fn, recurse=True):  # type: ignore[override]
-        self._parameter_list_cache = None
-        return super()._apply(fn, recurse)
+        result = super()._apply(fn, recurse)
+        if "backend" in self.__dict__:  # not while nn.Module builds itself
+            self._parameters_replaced()
+        return result
 
-    def _load_from_state_dict(self, *args, **kwargs) -> None:  # type: ignore[override]
-        self._parameter_list_cache = None
-        super()._load_from_state_dict(*args, **kwargs)
+    def __getstate__(self) -> dict[str, Any]:
+        # The backend holds views of the parameters: a copy or a pickle makes its own (__setstate__)
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
+        state = dict(state)
+        state.pop("backend", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        self._parameters_replaced()
 
     def forward(
         self, observation: th.Tensor, state: RNNState, episode_starts: th.Tensor, deterministic: bool = False
     ) -> tuple[th.Tensor, RNNState]:
         """
-        One step for a batch of envs: zero the state where an episode starts, then act.
+        One step for a batch of envs (``act``): zero the state where an episode starts, then act.
 
         :param observation: (batch, *obs_shape)
         :param state: State before this step, each tensor (batch, size_i).
@@ -440,10 +532,10 @@ class ReMASTERPolicy(BasePolicy):
         :param deterministic: Switch the neuronal noise off.
         :return: action means (batch, action_dim) in [-1, 1] and the new state (the one that produced them).
         """
-        keep = (1.0 - episode_starts.float()).unsqueeze(-1)
-        state = tuple(tensor * keep for tensor in state)
-        _, means, new_state = self.forward_sequence(observation.unsqueeze(0), state, deterministic=deterministic)
-        return means[0], new_state
+        weight = self.action_head.weight
+        starts = episode_starts.detach().cpu().numpy().astype(bool)
+        means, new_state = self.act(observation.detach().cpu().numpy(), state, starts, deterministic)
+        return th.as_tensor(means, dtype=weight.dtype, device=weight.device), tuple(new_state)
 
     def set_training_mode(self, mode: bool) -> None:
         # SB3 switches modes around every rollout (every 2 steps here); walking the submodules each
@@ -451,56 +543,21 @@ class ReMASTERPolicy(BasePolicy):
         if mode != self.training:
             super().set_training_mode(mode)
 
-    def act_with_kernels(
-        self, observation: np.ndarray, state: RNNState, episode_starts: np.ndarray
-    ) -> tuple[np.ndarray, RNNState] | None:
-        """
-        ``act`` on the core's compiled step (``MTSRNN.step_with_kernels``, ``LSTMCore.step_with_kernels``)
-        where its kernel path is on: the same maths and noise draws, numpy throughout (so no inference
-        mode to enter).
-
-        :param observation: (n_envs, *obs_shape)
-        :param state: State before this step, each tensor (n_envs, size_i).
-        :param episode_starts: (n_envs,) True where ``observation`` is the first of an episode.
-        :return: The action means in the parameters' dtype (float32 unless the policy was converted)
-            and the new state (a sequence of tensors made on first access, see ``step_with_kernels``);
-            None where the policy does not act on the kernels.
-        """
-        core = self.core
-        if not core.has_step_kernel:
-            return None
-        head = self.action_head
-        weight = head.weight
-        if not core._kernels_for(weight):
-            return None
-        return core.step_with_kernels(observation, state, episode_starts, weight, head.bias)
-
     def act(
-        self, observation: np.ndarray, state: RNNState, episode_starts: np.ndarray
+        self, observation: np.ndarray, state: RNNState, episode_starts: np.ndarray, deterministic: bool = False
     ) -> tuple[np.ndarray, RNNState]:
         """
-        The lean acting step of training: ``forward`` for numpy observations of a batch of envs,
-        without the value heads and with the state reset only where an episode starts.
+        The acting step of training, ``predict`` and recording: the backend's ``step`` (without the
+        value heads, the state reset only where an episode starts).
 
-        :param observation: (n_envs, *obs_shape)
+        :param observation: (n_envs, *obs_shape), numpy.
         :param state: State before this step, each tensor (n_envs, size_i).
         :param episode_starts: (n_envs,) True where ``observation`` is the first of an episode.
+        :param deterministic: Switch the neuronal noise off.
         :return: Action means (n_envs, action_dim) in [-1, 1] (float64) and the new state (on the
-            kernels a sequence of tensors, see ``act_with_kernels``).
+            kernels a sequence of tensors made on first access).
         """
-        stepped = self.act_with_kernels(observation, state, episode_starts)
-        if stepped is not None:
-            return stepped[0].astype(np.float64), stepped[1]
-        head = self.action_head
-        device = head.weight.device  # cheaper than BasePolicy.device, which walks the modules
-        with th.inference_mode():
-            x = th.as_tensor(observation, device=device).reshape(1, observation.shape[0], -1).float()
-            if episode_starts.any():
-                keep = th.as_tensor(~episode_starts, dtype=th.float32, device=device).unsqueeze(-1)
-                state = tuple(tensor * keep for tensor in state)
-            level_outputs, new_state = self.core(x, state)
-            means = th.tanh(F.linear(level_outputs[0][0], head.weight, head.bias))
-        return means.cpu().numpy().astype(np.float64), new_state
+        return self.backend.step(observation, state, episode_starts, self.action_head, deterministic)
 
     def _predict(  # type: ignore[override]
         self, observation: th.Tensor, state: RNNState, episode_starts: th.Tensor, deterministic: bool = False

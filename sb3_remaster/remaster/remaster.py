@@ -15,11 +15,15 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
-from tqdm.rich import tqdm
 
+try:
+    from tqdm.rich import tqdm
+except ImportError:  # tqdm and rich come with the `extra` extra, as in SB3 (its progress bar says so)
+    tqdm = None
+
+from sb3_remaster.common.backends import state_arrays
 from sb3_remaster.common.buffers import SequenceReplayBuffer
 from sb3_remaster.common.noise import AnnealedOUNoise
-from sb3_remaster.common.recurrent_cores import state_arrays
 from sb3_remaster.common.type_aliases import (
     ActingInputs,
     ReplayOutputs,
@@ -28,6 +32,7 @@ from sb3_remaster.common.type_aliases import (
     TrainingTargets,
     UpdateStats,
 )
+from sb3_remaster.remaster import update
 from sb3_remaster.remaster.policies import MtsrnnPolicy, ReMASTERPolicy
 
 SelfReMASTER = TypeVar("SelfReMASTER", bound="ReMASTER")
@@ -67,7 +72,7 @@ class ReMASTER(OffPolicyAlgorithm):
     the stored recurrent state with fresh neuronal noise ("stochastic experience replay"), with
     truncated BPTT inside each window.
 
-    Defaults are the paper's settings as the authors' code runs them (``shared/spec/original-code.md``).
+    Defaults are the paper's settings as the authors' public code (oist-cnru/ReMASTER) runs them.
     Exploration is built in: annealed OU action noise and annealed neuronal noise, both per episode
     by default (``noise_schedule_unit`` and schedules of the progress fit them to other tasks).
     Executed actions are the policy mean plus that noise and are **not** clipped to the action
@@ -115,7 +120,7 @@ class ReMASTER(OffPolicyAlgorithm):
         every row sampled), which collapsed on 3 of 6 phase-1 seeds against the authors' 0 of 6.
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
-        (spec 6, ``--singlev``).
+        (the authors' code's ``--singlev``).
     :param critic_loss_scale: Multiplies the critic loss (beta_v = 1.5 in the original; with RMSProp
         it matters only while the mean square is near its initial 1).
     :param actor_loss_scale: Multiplies the actor loss (beta_a = 0.5 in the original).
@@ -501,98 +506,26 @@ class ReMASTER(OffPolicyAlgorithm):
         """
         Act with the policy and the exploration noise (also during the warm-up, so that the stored
         states are the network's). Keeps the new state and the behaviour log-density for
-        ``_store_transition``. On the CPU kernels the exploration is compiled too
-        (``_explore_with_kernels``: the same numbers as ``_explore``).
+        ``_store_transition``, and counts the executed components outside [-1, 1].
         """
         amplitude = self._apply_noise_schedules()
         episode_starts = np.asarray(self._last_episode_starts, dtype=bool)
         policy = self.policy
-        stepped = policy.act_with_kernels(self._last_obs, self._rollout_state, episode_starts)  # type: ignore[arg-type]
-        if stepped is None:
-            mean, self._next_rollout_state = policy.act(
-                self._last_obs, self._rollout_state, episode_starts  # type: ignore[arg-type]
-            )
-            return self._explore(mean, episode_starts, amplitude)
-        means, self._next_rollout_state = stepped
-        explored = self._explore_with_kernels(means, episode_starts, amplitude)
-        return self._explore(means.astype(np.float64), episode_starts, amplitude) if explored is None else explored
-
-    def _explore(
-        self, mean: np.ndarray, episode_starts: np.ndarray, amplitude: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """
-        The exploration on the policy's means: the OU step, the executed action (stored, counted
-        where it leaves [-1, 1]) and its behaviour log-density (kept for ``_store_transition``).
-
-        :param mean: (n_envs, action_dim) the policy's means, float64.
-        :param episode_starts: (n_envs,) bool, True where the OU process restarts.
-        :param amplitude: The current OU amplitude.
-        :return: The action unscaled to the bounds (executed) and the scaled one (stored).
-        """
-        noise = self._ou_noise(amplitude, episode_starts)
-        scaled_action = mean + noise
-        self._out_of_bounds[0] += int(np.count_nonzero(np.abs(scaled_action) > 1.0))
-        self._out_of_bounds[1] += scaled_action.size
-        self._behaviour_log_prob = gaussian_log_prob(noise, amplitude + self.behaviour_std_eps)
-        return self.policy.unscale_action(scaled_action), scaled_action
-
-    def _explore_with_kernels(
-        self, means: np.ndarray, episode_starts: np.ndarray, amplitude: float
-    ) -> tuple[np.ndarray, np.ndarray] | None:
-        """
-        ``_explore`` in one compiled call (``kernels.ou_exploration_kernel``): the OU step, the
-        executed action, its behaviour log-density and the action unscaled to the bounds, bit for
-        bit as ``_explore`` computes them, from the same draw of the OU generator.
-
-        :param means: (n_envs, action_dim) the policy's means, float32 or float64.
-        :param episode_starts: (n_envs,) bool, True where the OU process restarts.
-        :param amplitude: The current OU amplitude.
-        :return: The unscaled and the scaled actions; None where ``_explore`` must run instead (a
-            policy with its own ``unscale_action``, an action space that is not flat).
-        """
-        ou = self._ou_noise
-        policy = self.policy
-        key = (amplitude, ou.theta, ou.clip, self.behaviour_std_eps, policy)
-        cache = self.__dict__.get("_exploration_cache")
-        # The space by identity: Box's == is np.allclose of the bounds
-        if cache is None or cache[0] != key or cache[1] is not policy.action_space:
-            cache = self._exploration_cache = (key, policy.action_space, self._exploration_constants(amplitude))
-        constants = cache[2]
-        if constants is None:
-            return None
-        kernel, coefs, low, span = constants
-        xi = ou.rng.standard_normal(ou.noise.shape)
-        # Fresh outputs every step: the caller keeps the actions, the OU process the noise
-        out, log_prob = np.empty((4, *xi.shape)), np.empty(xi.shape[0])
-        kernel(means, xi, ou.noise, episode_starts, coefs, low, span, out, log_prob, self._out_of_bounds)
-        if xi.shape[1] > 2:  # gaussian_log_prob's sum of the terms: numpy's summation order
-            log_prob = out[2].sum(-1) - coefs[5]
-        ou.noise = out[0]
-        self._behaviour_log_prob = log_prob
-        return out[3], out[1]
-
-    def _exploration_constants(self, amplitude: float) -> tuple | None:
-        """What ``_explore_with_kernels`` needs at this amplitude, computed as ``_explore`` computes it."""
-        from sb3_remaster.common.kernels import ou_exploration_kernel
-
-        space = self.policy.action_space
-        if type(self.policy).unscale_action is not BasePolicy.unscale_action or np.ndim(space.low) != 1:
-            return None
-        ou = self._ou_noise
-        std = amplitude + self.behaviour_std_eps
-        coefs = np.array(
-            [
-                1.0 - ou.theta,
-                amplitude * math.sqrt(2.0 * ou.theta),
-                ou.clip * amplitude,
-                amplitude,
-                std,
-                space.low.shape[0] * math.log(std),
-            ]
+        means, self._next_rollout_state = policy.act(self._last_obs, self._rollout_state, episode_starts)  # type: ignore[arg-type]
+        space = policy.action_space
+        explored = self._ou_noise.step(
+            means,
+            episode_starts,
+            amplitude,
+            amplitude + self.behaviour_std_eps,
+            space.low,  # type: ignore[attr-defined]
+            space.high,  # type: ignore[attr-defined]
+            compiled=policy.backend.compiled_exploration,
         )
-        # high - low in the space's dtype, as unscale_action subtracts them; float64 is exact for both
-        low, span = space.low.astype(np.float64), (space.high - space.low).astype(np.float64)
-        return ou_exploration_kernel, coefs, low, span
+        self._out_of_bounds[0] += explored.out_of_bounds
+        self._out_of_bounds[1] += explored.scaled_action.size
+        self._behaviour_log_prob = explored.log_prob
+        return explored.action, explored.scaled_action
 
     def _store_transition(
         self,
@@ -706,7 +639,7 @@ class ReMASTER(OffPolicyAlgorithm):
     @th.no_grad()
     def targets_from_replay(self, data: SequenceReplayBufferSamples, replay: ReplayOutputs) -> TrainingTargets:
         """
-        The update's targets from the values and means of the replay passes (spec 3.2, 3.3).
+        The update's targets from the values and means of the replay passes (``update.compute_targets``).
 
         Per level l, the one-step TD error ``delta_l = r + gamma_l (1 - done) V_l(s_t+1) - V_l(s_t)``
         (time-outs have done = 0 and bootstrap), the critic target ``V_l + rho delta_l`` with the
@@ -717,24 +650,15 @@ class ReMASTER(OffPolicyAlgorithm):
         :param data: The windows.
         :param replay: The target passes over them.
         """
-        n_levels = len(self.level_gammas)
-        values, next_values, means = replay.values, replay.next_values, replay.means
-        behaviour_std = self.action_noise_amplitude + self.behaviour_std_eps
-        # Importance ratio of the current over the behaviour policy, truncated at rho_max
-        log_ratio = gaussian_log_prob(data.actions - means, behaviour_std) - data.behaviour_log_probs
-        rho = th.exp(th.clamp(log_ratio, max=math.log(self.rho_max)))
-        gammas = th.tensor(self.level_gammas, device=values.device, dtype=values.dtype).view(n_levels, 1, 1)
-        # One-step TD error per level, (n_levels, seq_len, n_seq); time-outs bootstrap (done = 0)
-        td_errors = data.rewards + gammas * (1.0 - data.dones) * next_values - values
-        value_targets = values + rho * td_errors
-        if self.single_value:
-            value_targets[1:] = values[1:]
-        # Actor target: a step of rho * delta_1 * grad log pi on the mean (spec 3.3)
-        advantage = (rho * td_errors[0]).unsqueeze(-1)
-        mean_targets = means + advantage * (data.actions - means) / (2 * behaviour_std**2)
-        if self.actor_target_clip < math.inf:
-            mean_targets = mean_targets.clamp(-self.actor_target_clip, self.actor_target_clip)
-        return TrainingTargets(value_targets, mean_targets, rho, log_ratio >= math.log(self.rho_max))
+        return update.compute_targets(
+            data,
+            replay,
+            self.level_gammas,
+            self.action_noise_amplitude + self.behaviour_std_eps,
+            self.rho_max,
+            self.single_value,
+            self.actor_target_clip,
+        )
 
     def gradient_step(self, data: SequenceReplayBufferSamples) -> UpdateStats:
         """
@@ -747,11 +671,9 @@ class ReMASTER(OffPolicyAlgorithm):
         policy = self.policy
         mask = data.mask
         seq_len, n_seq = mask.shape
-        n_levels = len(self.level_gammas)
         # Fresh neuronal noise for the three passes (targets A and B, training), drawn at once
         noise = policy.core.draw_noise(seq_len + 1, 3 * n_seq, self.device)
-        replay = None
-        if policy.hand_backward and self.target_policy is None:
+        if self.target_policy is None:
             # The training pass joins the target passes in one batched no-grad pass
             replay = policy.replay(
                 data.observations,
@@ -761,56 +683,39 @@ class ReMASTER(OffPolicyAlgorithm):
                 with_training_pass=True,
                 **self._pass_b_start(data),
             )
-            targets = self.targets_from_replay(data, replay)
-        else:
-            targets = self.compute_targets(data, [None if n is None else n[:, : 2 * n_seq] for n in noise])
-
-        live = mask.unsqueeze(-1)
-        n_live = mask.sum().clamp(min=1.0)
-        diagnostics: dict[str, th.Tensor] = {}
-
-        def losses(values: th.Tensor, means: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-            # Means over all entries, masked ones included, as the original's mean squared errors
-            value_errors = (targets.values - values) ** 2 * mask
-            mean_errors = (targets.means - means) ** 2 * live
-            critic_loss = self.critic_loss_scale * value_errors.sum() / value_errors.numel()
-            actor_loss = self.actor_loss_scale * mean_errors.sum() / (n_levels * mean_errors.numel())
-            with th.no_grad():
-                diagnostics["value_losses"] = value_errors.sum(dim=(1, 2)) / n_live
-                # |pre-tanh| > 2 exactly where |tanh| > tanh(2)
-                saturated = (means.abs() > math.tanh(2.0)) * live
-                diagnostics["mean_saturation"] = saturated.sum(dim=(0, 1)) / n_live
-                distance = (targets.means - means).abs() * live
-                diagnostics["actor_target_distance"] = distance.sum() / (n_live * means.shape[-1])
-            return critic_loss, actor_loss
-
-        if replay is not None:
-            # The training pass's heads ran in the replay; the losses' gradients with respect to its
-            # values and means in closed form, then the heads' and the recurrence's by hand
-            values, means = replay.training_values, replay.training_means
-            with th.no_grad():
-                critic_loss, actor_loss = losses(values, means)
-                value_grad = (targets.values - values) * mask * (-2.0 * self.critic_loss_scale / values.numel())
-                mean_grad = (targets.means - means) * live * (-2.0 * self.actor_loss_scale / (n_levels * means.numel()))
-            critic_grads, actor_grads = policy.gradients_from_heads(
+        else:  # the target passes on the target network, the training pass on the network trained
+            replay = self.target_policy.replay(
                 data.observations,
+                data.next_observations,
                 data.initial_states,
-                replay.training_outputs,
-                means,
-                [value_grad, None],
-                [None, mean_grad],
+                [None if n is None else n[:, : 2 * n_seq] for n in noise],
+                **self._pass_b_start(data),
             )
-        else:
             training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
-            (critic_loss, actor_loss), (critic_grads, actor_grads) = policy.loss_gradients(
-                data.observations, data.initial_states, losses, noise=training_noise
-            )
+            replay = replay._replace(**policy.training_pass(data.observations, data.initial_states, training_noise))
+        targets = self.targets_from_replay(data, replay)
+        terms: list[update.Losses] = []
+
+        def head_gradients(values: th.Tensor, means: th.Tensor):
+            # Both losses of the training pass and their gradients by its values and means
+            terms.append(update.losses(targets, values, means, mask, self.critic_loss_scale, self.actor_loss_scale))
+            loss = terms[-1]
+            return (loss.critic_loss, loss.actor_loss), (loss.value_grad, None), (None, loss.mean_grad)
+
+        (critic_loss, actor_loss), (critic_grads, actor_grads) = policy.training_gradients(
+            data.observations,
+            data.initial_states,
+            head_gradients,
+            training=replay,
+            noise=[None if n is None else n[:-1, 2 * n_seq :] for n in noise],
+        )
+        diagnostics = terms[-1]
         if not (math.isfinite(critic_loss.item()) and math.isfinite(actor_loss.item())):
             raise NonFiniteLossError(
                 f"ReMASTER stopped: non-finite loss (critic_loss={critic_loss.item()}, actor_loss="
                 f"{actor_loss.item()}) at update {self._n_updates}; the weights were not changed"
             )
-        # Two optimisers over all parameters, each with the gradient of its own loss (spec 3.5)
+        # Two optimisers over all parameters, each with the gradient of its own loss (as the authors' code)
         params = policy.trainable_parameters()
         grad_norms = []
         for optimizer, grads in ((policy.critic_optimizer, critic_grads), (policy.actor_optimizer, actor_grads)):
@@ -826,23 +731,28 @@ class ReMASTER(OffPolicyAlgorithm):
         if self.target_policy is not None:
             polyak_update(policy.parameters(), self.target_policy.parameters(), self.target_tau)
 
+        n_live = mask.sum().clamp(min=1.0)
         with th.no_grad():
             stats = UpdateStats(
                 critic_loss=critic_loss.detach(),
                 actor_loss=actor_loss.detach(),
                 rho_mean=(targets.rho * mask).sum() / n_live,
                 rho_clipped_fraction=(targets.rho_clipped.float() * mask).sum() / n_live,
-                value_losses=diagnostics["value_losses"],
+                value_losses=diagnostics.value_losses,
                 critic_grad_norm=grad_norms[0],
                 actor_grad_norm=grad_norms[1],
-                mean_saturation=diagnostics["mean_saturation"],
-                actor_target_distance=diagnostics["actor_target_distance"],
+                mean_saturation=diagnostics.mean_saturation,
+                actor_target_distance=diagnostics.actor_target_distance,
             )
-        self._on_gradient_step(data, targets, stats)
+        self._on_gradient_step(data, targets, stats, replay)
         return stats
 
     def _on_gradient_step(
-        self, data: SequenceReplayBufferSamples, targets: TrainingTargets, stats: UpdateStats
+        self,
+        data: SequenceReplayBufferSamples,
+        targets: TrainingTargets,
+        stats: UpdateStats,
+        replay: ReplayOutputs | None = None,
     ) -> None:
         """
         Called after every gradient step, after both optimiser steps; does nothing. Override it in a
@@ -851,6 +761,7 @@ class ReMASTER(OffPolicyAlgorithm):
         :param data: The update's batch of windows.
         :param targets: Its targets.
         :param stats: Its statistics.
+        :param replay: The replay passes the targets came from (with the training pass).
         """
 
     # ----- learn -----------------------------------------------------------------------------------
@@ -1109,16 +1020,3 @@ def total_norm(tensors: Sequence[th.Tensor]) -> th.Tensor:
     if not tensors:
         return th.zeros(())
     return th.linalg.vector_norm(th.stack(th._foreach_norm(tensors)))
-
-
-def gaussian_log_prob(deviation: Any, std: float) -> Any:
-    """
-    Log-density of a diagonal Gaussian with equal std, summed over the last axis, without the
-    constant -log(sqrt(2 pi)) per dimension (it cancels in the importance ratio). Works on numpy
-    arrays and tensors.
-
-    :param deviation: action minus mean, (..., action_dim)
-    :param std: the std of every dimension
-    :return: (...,)
-    """
-    return (-0.5 * (deviation / std) ** 2).sum(-1) - deviation.shape[-1] * math.log(std)

@@ -1,5 +1,5 @@
 """
-ReMASTER in the RL Baselines3 Zoo (``rl_zoo3``), without a fork of the zoo (GitHub issue 15).
+ReMASTER in the RL Baselines3 Zoo (``rl_zoo3``), without a fork of the zoo.
 
 Install the optional extra, ``pip install -e ".[zoo]"``, then use the zoo's own scripts through
 this module, which registers ReMASTER first::
@@ -14,8 +14,9 @@ this module, which registers ReMASTER first::
 
 Every option of the zoo's ``train`` and ``enjoy`` works as documented by the zoo (``-params``,
 ``--n-timesteps``, ``--eval-freq``, ``--save-freq``, ``-tb``, ``--storage``, ...). For ``--algo
-remaster`` without ``--conf-file``, ``train`` reads ``hyperparams/remaster.yml`` of this repository
-(the zoo's default path is inside the ``rl_zoo3`` package, where no ``remaster.yml`` exists). The
+remaster`` without ``--conf-file``, ``train`` reads ``remaster.yml`` of this package
+(``DEFAULT_CONF_FILE``, installed with it; the zoo's default path is inside the ``rl_zoo3``
+package, where no ``remaster.yml`` exists). The
 LSTM core: ``-params policy_kwargs:"dict(rnn_type='lstm')"`` (and another ``-f`` log folder).
 
 Notes on the zoo's conventions for ReMASTER:
@@ -42,9 +43,8 @@ from typing import Any
 #: The zoo's name of the algorithm (``--algo remaster``).
 ALGO_NAME = "remaster"
 
-#: ``hyperparams/remaster.yml`` at the repository root (present in a source checkout or an
-#: editable install).
-DEFAULT_CONF_FILE = Path(__file__).resolve().parents[2] / "hyperparams" / f"{ALGO_NAME}.yml"
+#: The zoo hyperparameters of ReMASTER (tuned and starting-point entries), installed with the package.
+DEFAULT_CONF_FILE = Path(__file__).resolve().parent / f"{ALGO_NAME}.yml"
 
 #: The zoo's scripts that ``python -m sb3_remaster.zoo`` forwards to (as ``python -m rl_zoo3.cli``).
 SCRIPTS = ("train", "enjoy", "plot_train", "plot_from_file", "all_plots")
@@ -165,8 +165,8 @@ def _with_default_conf_file(argv: list[str]) -> list[str]:
         return argv
     if not DEFAULT_CONF_FILE.is_file():
         raise FileNotFoundError(
-            f"ReMASTER's zoo hyperparameters are not at {DEFAULT_CONF_FILE} (not a source checkout?): "
-            "pass --conf-file path/to/remaster.yml"
+            f"ReMASTER's zoo hyperparameters are not at {DEFAULT_CONF_FILE} (an install without the package "
+            "data?): pass --conf-file path/to/remaster.yml"
         )
     return [*argv, "--conf-file", str(DEFAULT_CONF_FILE)]
 

@@ -1,5 +1,0 @@
-import sys
-
-from sb3_remaster.experiments.cli import main
-
-sys.exit(main())
