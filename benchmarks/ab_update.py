@@ -6,8 +6,9 @@ two source trees of this repository, e.g. a worktree of an earlier commit and th
     python benchmarks/ab_update.py /tmp/before .  [--rounds 5] [--updates 200] [--lstm]
 
 Each round runs every tree once, in turn, in its own process (``PYTHONPATH`` set to the tree), on
-the same seeded model and buffer; the report gives each tree's median over the rounds of its
-median update time, and their ratio. Pause other work on the machine while it runs.
+the same seeded model and buffer; the report gives each tree's median and minimum over the rounds
+of its median update time, and their ratios (the minimum is the steadier read where the machine's
+speed drifts between rounds). Pause other work on the machine while it runs.
 """
 
 from __future__ import annotations
@@ -64,7 +65,11 @@ def main() -> None:
     base, new = args.trees
     for tree in args.trees:
         print(f"{tree}: median update {medians[tree]:.3f} ms (rounds: {', '.join(f'{t:.3f}' for t in times[tree])})")
-    print(f"{new} / {base}: {medians[new] / medians[base]:.3f}  ({rnn_type}, cpu_kernels={kernels})")
+    minima = {tree: min(values) for tree, values in times.items()}
+    print(
+        f"{new} / {base}: median {medians[new] / medians[base]:.3f}, minimum {minima[new] / minima[base]:.3f}"
+        f"  ({rnn_type}, cpu_kernels={kernels})"
+    )
 
 
 if __name__ == "__main__":
