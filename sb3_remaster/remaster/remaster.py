@@ -34,6 +34,8 @@ from sb3_remaster.common.type_aliases import (
 )
 from sb3_remaster.remaster import update
 from sb3_remaster.remaster.policies import MtsrnnPolicy, ReMASTERPolicy
+from sb3_remaster.remaster.schedules import NoiseSchedules
+from sb3_remaster.remaster.snapshot import CollectionState
 
 SelfReMASTER = TypeVar("SelfReMASTER", bound="ReMASTER")
 
@@ -62,7 +64,7 @@ class EpisodeProgressBar(ProgressBarCallback):
         return True
 
 
-class ReMASTER(OffPolicyAlgorithm):
+class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
     """
     ReMASTER (Han, Doya & Tani): an off-policy advantage actor-critic for recurrent policies. Each
     level of the multiple-timescale RNN has its own critic with discount ``gamma_l = 1 - K / tau_l``;
@@ -360,106 +362,7 @@ class ReMASTER(OffPolicyAlgorithm):
         """Episodes finished so far (summed over envs), over every ``learn`` call of the model."""
         return self._episode_num
 
-    # ----- schedules -------------------------------------------------------------------------------
-    #: Allowed values of ``noise_schedule_unit``.
-    NOISE_SCHEDULE_UNITS: ClassVar[tuple[str, ...]] = ("episode", "step")
-
-    @staticmethod
-    def _is_number(value: Any) -> bool:
-        """A real number (Python's or NumPy's, not a bool) that compares with floats."""
-        return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
-
-    def _check_noise_schedules(self) -> None:
-        """ValueError for bad noise-schedule arguments, naming the argument and what it allows."""
-        if self.noise_schedule_unit not in self.NOISE_SCHEDULE_UNITS:
-            raise ValueError(
-                f"noise_schedule_unit must be one of {self.NOISE_SCHEDULE_UNITS}, got {self.noise_schedule_unit!r}"
-            )
-        for name in ("action_noise_scale", "action_noise_floor"):
-            value = getattr(self, name)
-            if not (self._is_number(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
-        for name in ("action_noise_decay", "neuronal_noise_decay"):
-            value = getattr(self, name)
-            if callable(value):
-                self._decay_factor(name)  # the schedule's value at the start (progress_remaining = 1)
-            elif not (self._is_number(value) and value >= 0.0):
-                raise ValueError(
-                    f"{name} must be a number >= 0 (a decay rate per {self.noise_schedule_unit}) or a callable "
-                    f"of progress_remaining returning the decay factor, got {value!r}"
-                )
-
-    @property
-    def schedule_episode(self) -> int:
-        """Episodes finished (summed over envs) since the noise schedules (re)started."""
-        return max(self._episode_num - self._schedule_start_episode, 0)
-
-    @property
-    def schedule_step(self) -> int:
-        """Env steps (summed over envs) since the noise schedules (re)started."""
-        return max(self.num_timesteps - self._warmup_start_timestep, 0)
-
-    @property
-    def schedule_count(self) -> int:
-        """n of the exponential decays: ``schedule_episode`` or ``schedule_step`` (``noise_schedule_unit``)."""
-        return self.schedule_step if self.noise_schedule_unit == "step" else self.schedule_episode
-
-    def _decay_factor(self, name: str) -> float:
-        """exp(-decay * n) of the decay ``name``, or its schedule's value at the current progress."""
-        decay = getattr(self, name)
-        if callable(decay):
-            progress = self._current_progress_remaining
-            factor = decay(progress)
-            if not (self._is_number(factor) and math.isfinite(factor) and factor >= 0.0):
-                raise ValueError(
-                    f"{name}, a schedule of progress_remaining, must return a finite number >= 0, "
-                    f"got {factor!r} at progress_remaining={progress}"
-                )
-            return float(factor)
-        return math.exp(-decay * self.schedule_count)
-
-    @property
-    def action_noise_amplitude(self) -> float:
-        """Current OU amplitude e = scale * exp(-decay * n) + floor (or scale * decay(progress) + floor)."""
-        return self.action_noise_scale * self._decay_factor("action_noise_decay") + self.action_noise_floor
-
-    @property
-    def neuronal_noise_multiplier(self) -> float:
-        """Current factor exp(-decay * n) (or decay(progress)) on every level's neuronal noise std."""
-        return self._decay_factor("neuronal_noise_decay")
-
-    def _noise_levels(self) -> tuple[float, float]:
-        """
-        ``(neuronal_noise_multiplier, action_noise_amplitude)``, read every step: with both decays
-        given as rates, computed again only when their inputs change (once per episode, or per step
-        with ``noise_schedule_unit="step"``); a schedule of the progress is called every time.
-        """
-        action_decay, neuronal_decay = self.action_noise_decay, self.neuronal_noise_decay
-        if callable(action_decay) or callable(neuronal_decay):
-            return self.neuronal_noise_multiplier, self.action_noise_amplitude
-        # The count's inputs directly (schedule_count without its properties' calls)
-        if self.noise_schedule_unit == "step":
-            count = self.num_timesteps - self._warmup_start_timestep
-        else:
-            count = self._episode_num - self._schedule_start_episode
-        key = (count, action_decay, neuronal_decay, self.action_noise_scale, self.action_noise_floor)
-        cached = self.__dict__.get("_noise_levels_cache")
-        if cached is None or cached[0] != key:
-            cached = self._noise_levels_cache = (key, (self.neuronal_noise_multiplier, self.action_noise_amplitude))
-        return cached[1]
-
-    def _apply_noise_schedules(self) -> float:
-        """Put the neuronal noise multiplier and the action std on their schedules; returns the amplitude."""
-        # Set only on change: nn.Module attribute writes are slow, and this runs every step
-        multiplier, amplitude = self._noise_levels()
-        if self.policy.core.noise_multiplier != multiplier:
-            self.policy.core.noise_multiplier = multiplier
-            if self.target_policy is not None:
-                self.target_policy.core.noise_multiplier = multiplier
-        if self.policy.action_std != amplitude:
-            self.policy.action_std = amplitude
-        return amplitude
-
+    # ----- schedules (their computation: NoiseSchedules) ----------------------------------------------
     def restart_schedules(
         self,
         action_noise_decay: float | Schedule | None = None,
@@ -873,109 +776,6 @@ class ReMASTER(OffPolicyAlgorithm):
         else:
             episodes_at_start, max_episodes = budget
             self._current_progress_remaining = 1.0 - (self._episode_num - episodes_at_start) / max_episodes
-
-    # ----- collection state (exact resume) ---------------------------------------------------------
-    def get_collection_state(self, include_env: bool = True) -> dict[str, Any]:
-        """
-        A snapshot of what collection and training draw on besides the weights and optimiser state
-        (``save``) and the replay buffer (``save_replay_buffer``): the step, episode and update
-        counters and the progress, the last observation and episode starts, the recurrent rollout
-        state, the OU noise process and its generator, SB3's episode statistics, the generators of
-        the action and observation spaces, the global generators the replay sampling and the
-        neuronal noise draw from (NumPy's, Python's ``random``, torch's CPU and, once initialised,
-        CUDA ones), and with ``include_env`` a copy of the env, with its generator and the episode
-        in progress.
-
-        Taken between two rollouts (after ``train``, e.g. in a callback's ``_on_rollout_start``)
-        together with ``save`` (and ``save_replay_buffer``), and given back to the loaded model with
-        ``set_collection_state``, ``learn(..., reset_num_timesteps=False)`` goes on step for step as
-        the uninterrupted ``learn`` would have, also from the middle of an episode (under an
-        episode budget pass the episodes left as ``max_episodes``, and ``set_episode_budget`` for
-        the schedules' progress). Taking it changes nothing in the model or the run.
-
-        :param include_env: Include a deep copy of ``self.env`` (it must deep-copy and pickle, as a
-            ``DummyVecEnv`` of ordinary envs does; a ``SubprocVecEnv`` does not).
-        :return: A deep copy that pickles (with the env, if it pickles).
-        """
-        import random
-
-        def generator(space: spaces.Space | None) -> np.random.Generator | None:
-            return deepcopy(getattr(space, "_np_random", None))
-
-        cuda = th.cuda.is_available() and th.cuda.is_initialized()
-        state = {
-            "num_timesteps": int(self.num_timesteps),
-            "episode_num": int(self._episode_num),
-            "n_updates": int(self._n_updates),
-            "progress_remaining": float(self._current_progress_remaining),
-            "schedule_start_episode": int(self._schedule_start_episode),
-            "warmup_start_timestep": int(self._warmup_start_timestep),
-            "last_obs": deepcopy(self._last_obs),
-            "last_original_obs": deepcopy(self._last_original_obs),
-            "last_episode_starts": deepcopy(self._last_episode_starts),
-            "rollout_state": tuple(tensor.detach().cpu().numpy().copy() for tensor in self._rollout_state),
-            "ou_noise": self._ou_noise.noise.copy(),
-            "ou_rng": deepcopy(self._ou_noise.rng),
-            "ep_info_buffer": None if self.ep_info_buffer is None else list(deepcopy(self.ep_info_buffer)),
-            "ep_success_buffer": None if self.ep_success_buffer is None else list(self.ep_success_buffer),
-            "action_space_rng": generator(self.action_space),
-            "observation_space_rng": generator(self.observation_space),
-            "global_rngs": {
-                "python": random.getstate(),
-                "numpy": np.random.get_state(),
-                "torch": th.get_rng_state(),
-                "cuda": th.cuda.get_rng_state_all() if cuda else None,
-            },
-        }
-        if include_env:
-            state["env"] = deepcopy(self.env)
-        return state
-
-    def set_collection_state(self, state: dict[str, Any]) -> None:
-        """
-        Put back a ``get_collection_state`` snapshot, on a model loaded from the ``save`` made with
-        it (and its replay buffer): the env of the snapshot (if it has one) becomes the model's
-        env, without a reset, and the global generators are set as they were. ``state`` is not
-        changed (it can be given back again).
-
-        :param state: What ``get_collection_state`` returned (or its unpickled copy).
-        """
-        import random
-        from collections import deque
-
-        if state.get("env") is not None:
-            self.set_env(deepcopy(state["env"]), force_reset=False)
-        self.num_timesteps = int(state["num_timesteps"])
-        self._episode_num = int(state["episode_num"])
-        self._n_updates = int(state["n_updates"])
-        self._current_progress_remaining = float(state["progress_remaining"])
-        self._schedule_start_episode = int(state["schedule_start_episode"])
-        self._warmup_start_timestep = int(state["warmup_start_timestep"])
-        self._last_obs = deepcopy(state["last_obs"])
-        self._last_original_obs = deepcopy(state["last_original_obs"])
-        self._last_episode_starts = deepcopy(state["last_episode_starts"])
-        self._rollout_state = tuple(
-            th.as_tensor(array, device=self.device).clone() for array in state["rollout_state"]
-        )
-        noise = np.array(state["ou_noise"], dtype=np.float64)
-        self._noise_rng = deepcopy(state["ou_rng"])
-        n_envs, action_dim = noise.shape
-        self._ou_noise = AnnealedOUNoise(n_envs, action_dim, self.ou_theta, self.ou_clip, self._noise_rng)
-        self._ou_noise.noise = noise
-        for name in ("ep_info_buffer", "ep_success_buffer"):
-            if state[name] is not None:
-                setattr(self, name, deque(deepcopy(state[name]), maxlen=self._stats_window_size))
-        spaces_rngs = ((self.action_space, "action_space_rng"), (self.observation_space, "observation_space_rng"))
-        for space, key in spaces_rngs:
-            if state[key] is not None and space is not None:
-                space._np_random = deepcopy(state[key])  # gymnasium has no public setter for it
-        self._apply_noise_schedules()
-        rngs = state["global_rngs"]
-        random.setstate(rngs["python"])
-        np.random.set_state(rngs["numpy"])
-        th.set_rng_state(rngs["torch"])
-        if rngs["cuda"] is not None and th.cuda.is_available():
-            th.cuda.set_rng_state_all(rngs["cuda"])
 
     def set_episode_budget(self, episodes_at_start: int, max_episodes: int) -> None:
         """
