@@ -68,6 +68,12 @@ def test_a_restart_from_an_earlier_point_keeps_the_rows_it_cuts(tmp_path, uninte
     assert _rows(second.run_dir) == _rows(uninterrupted.run_dir)  # and the run is the uninterrupted one
     sessions = run_dir.read_config()["sessions"]
     assert [s["from_episode"] for s in sessions] == [0, first.episodes]
+    # and the results page lists the attempt with what it cut
+    from remaster_lab.reporting.page import _abandoned_lines
+    from remaster_lab.reporting.runs import load_runs
+
+    table = _abandoned_lines(load_runs(tmp_path))[1]
+    assert f"| ReMASTER | 0 | {first.episodes + 2:,} logged, the last 2 cut |" in table
 
 
 def test_a_checkpoint_root_outside_the_run_resumes_exactly_in_a_fresh_clone(tmp_path, monkeypatch, uninterrupted):

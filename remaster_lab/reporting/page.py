@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from remaster_lab.analysis.consistency import table_markdown
-from remaster_lab.experiments.run_dir import LOG_INTERVAL_EPISODES
+from remaster_lab.experiments.run_dir import LOG_INTERVAL_EPISODES, RunDir
 from remaster_lab.reporting.analyses import ClampReport
 from remaster_lab.reporting.claims import claims_rows
 from remaster_lab.reporting.metrics import DIAGNOSTIC_TAIL, EARLY_EPISODES, LEARNED_AT, REPORTED_VARIANTS
@@ -194,6 +194,35 @@ def _success_section(report: PaperResults) -> list[str]:
                  r["final_success_last_1000"], r["final_success_last_100"]]
                 for r in report.times
             ],
+        )
+    )
+    return lines + _abandoned_lines(report.runs)
+
+
+def _abandoned_lines(runs: Sequence[RunData]) -> list[str]:
+    """The attempts each run abandoned (a restart from an earlier point), whose logs are kept beside it."""
+    def attempt(path: Path, kept: list[str]) -> str:
+        lines = path.read_text().splitlines()[1:]
+        shared = next((i for i, (a, b) in enumerate(zip(lines, kept)) if a != b), min(len(lines), len(kept)))
+        return f"{len(lines):,} logged, the last {len(lines) - shared:,} cut"
+
+    found = []
+    for run in runs:
+        run_dir = RunDir(run.run_dir)
+        kept = run_dir.episodes_path.read_text().splitlines()[1:]
+        attempts = [attempt(path, kept) for path in run_dir.abandoned_logs()]
+        if attempts:
+            found.append((run, attempts))
+    if not found:
+        return ["\nNo run has an abandoned attempt (a restart that cut logged episodes).\n"]
+    lines = [
+        "\nAbandoned attempts: logged episodes that a restart from an earlier point cut, kept beside the run as "
+        "`episodes.csv.abandoned-<time>` (the tables above use the run's `episodes.csv`):\n"
+    ]
+    lines.append(
+        markdown_table(
+            ["variant", "seed", "abandoned attempts (episodes)"],
+            [[label(run.variant), run.seed, "; ".join(rows)] for run, rows in found],
         )
     )
     return lines

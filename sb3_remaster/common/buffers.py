@@ -343,12 +343,19 @@ class SequenceReplayBuffer(ReplayBuffer):
             gather(self.behaviour_log_probs),
         )
 
-        def to_torch(array: np.ndarray, dtype: type = np.float32) -> th.Tensor:
+        def to_torch(array: Any, dtype: type = np.float32) -> th.Tensor:
             # Every array here is a new one: shared on the CPU (from_numpy is the cheapest), copied elsewhere
             return th.from_numpy(np.asarray(array, dtype=dtype)).to(self.device)
 
+        observations, actions, next_observations, dones_, rewards, mask_, log_probs = (to_torch(a) for a in data)
         return SequenceReplayBufferSamples(
-            *(to_torch(array) for array in data),
+            observations=observations,
+            actions=actions,
+            next_observations=next_observations,
+            dones=dones_,
+            rewards=rewards,
+            mask=mask_,
+            behaviour_log_probs=log_probs,
             initial_states=tuple(to_torch(state) for state in initial_states),
             first_step_states=tuple(to_torch(state) for state in first_step_states),
             stored_next_start=to_torch(stored_next_start, np.bool_),

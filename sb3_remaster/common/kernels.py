@@ -261,7 +261,7 @@ class MTSRNNLayout:
         self.state_size = sum(sizes)
         dims = np.zeros((n_levels, 6), dtype=np.int64)
         offset, column = 0, 0
-        by_name = {}
+        by_name: dict[str, tuple[int, tuple[int, ...]]] = {}
         for l, n in enumerate(sizes):
             below = self.input_dim if l == 0 else sizes[l - 1]
             above = sizes[l + 1] if l + 1 < n_levels else 0

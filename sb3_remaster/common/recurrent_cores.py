@@ -30,7 +30,7 @@ from sb3_remaster.common.type_aliases import RNNState
 def parameters_replaced_after_load(module: nn.Module, incompatible_keys: object) -> None:
     """A ``load_state_dict`` post hook (a function, so that the module still pickles): the
     Parameters may be new objects (``assign=True``), so what follows them is made again."""
-    module._parameters_replaced()
+    getattr(module, "_parameters_replaced")()  # noqa: B009  (nn.Module's attributes type as tensors)
 
 
 class RecurrentCore(nn.Module):
@@ -243,8 +243,8 @@ class MTSRNN(RecurrentCore):
             if noise is None:  # drawn here: scale in place
                 draw = th.randn(seq_len, batch_size, self.level_sizes[level], device=x.device)
                 scaled_noise[level] = draw.mul_(std)
-            elif noise[level] is not None:
-                scaled_noise[level] = noise[level] * std
+            elif (given := noise[level]) is not None:
+                scaled_noise[level] = given * std
 
         outputs: list[list[th.Tensor]] = [[] for _ in range(n_levels)]
         for t in range(seq_len):
@@ -305,8 +305,9 @@ class MTSRNN(RecurrentCore):
         ]
         # Where the gradient of the drive of level l goes, scaled by the leak 1/tau_l
         to_own = [(leak[l] * self.recurrent_weights[l]).t() for l in range(n_levels)]
-        to_below = [None] + [(leak[l] * self.bottom_up_weights[l - 1]).t() for l in range(1, n_levels)]
-        to_above = [(leak[l] * self.top_down_weights[l]).t() for l in range(n_levels - 1)] + [None]
+        # (index 0 of to_below and the top level's to_above are never read)
+        to_below = [to_own[0]] + [(leak[l] * self.bottom_up_weights[l - 1]).t() for l in range(1, n_levels)]
+        to_above = [(leak[l] * self.top_down_weights[l]).t() for l in range(n_levels - 1)] + [to_own[-1]]
 
         pending = [grads_in[l][seq_len - 1] for l in range(n_levels)]  # dL/dc_l(t) gathered so far
         grad_u: list[th.Tensor | None] = [None] * n_levels
@@ -317,14 +318,15 @@ class MTSRNN(RecurrentCore):
                 grad_z = pending[l] * tanh_slopes[l][t]
                 previous = grad_u[l]
                 # u(t+1) = (1 - 1/tau) u(t) + drive / tau
-                grad_u[l] = grad_z if previous is None else th.add(grad_z, previous, alpha=1.0 - leak[l])
-                grad_u_steps[l].append(grad_u[l])
+                step = grad_z if previous is None else th.add(grad_z, previous, alpha=1.0 - leak[l])
+                grad_u[l] = step
+                grad_u_steps[l].append(step)
                 if l > 0:  # bottom-up input c_{l-1}(t), same step: still to be processed
-                    pending[l - 1].addmm_(grad_u[l], to_below[l])
+                    pending[l - 1].addmm_(step, to_below[l])
                 if earlier is not None:
-                    earlier[l].addmm_(grad_u[l], to_own[l])
+                    earlier[l].addmm_(step, to_own[l])
                     if l < n_levels - 1:  # top-down input c_{l+1}(t-1)
-                        earlier[l + 1].addmm_(grad_u[l], to_above[l])
+                        earlier[l + 1].addmm_(step, to_above[l])
             if earlier is not None:
                 pending = earlier
 
@@ -390,15 +392,16 @@ class LSTMCore(RecurrentCore):
         # PyTorch gate order is (input, forget, cell, output); TF1 initialises the joint kernel
         # [(input + hidden) x 4 hidden] Glorot-uniform.
         limit = math.sqrt(6.0 / (input_dim + hidden_size + 4 * hidden_size))
+        weight_ih, weight_hh, bias_ih, bias_hh = self.lstm.all_weights[0]  # (nn.LSTM names them at run time)
         with th.no_grad():
-            nn.init.uniform_(self.lstm.weight_ih_l0, -limit, limit)
-            nn.init.uniform_(self.lstm.weight_hh_l0, -limit, limit)
-            self.lstm.bias_ih_l0.zero_()
-            self.lstm.bias_hh_l0.zero_()
-            self.lstm.bias_hh_l0[hidden_size : 2 * hidden_size] = 1.0
+            nn.init.uniform_(weight_ih, -limit, limit)
+            nn.init.uniform_(weight_hh, -limit, limit)
+            bias_ih.zero_()
+            bias_hh.zero_()
+            bias_hh[hidden_size : 2 * hidden_size] = 1.0
         # TF's cell has one bias vector; PyTorch's second one stays at zero, so that RMSProp does not
         # step the bias twice (26,628 trainable parameters, as the original)
-        self.lstm.bias_ih_l0.requires_grad_(False)
+        bias_ih.requires_grad_(False)
 
     def level_output_state_names(self) -> tuple[str, ...]:
         return ("h",)

@@ -297,12 +297,13 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         # The target network of the target passes, only where one is asked for (target_tau < 1)
         self.target_policy: ReMASTERPolicy | None = None
         if self.target_tau < 1.0:
-            self.target_policy = self.policy_class(  # type: ignore[assignment]
+            target: ReMASTERPolicy = self.policy_class(  # type: ignore[assignment]
                 self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
             ).to(self.device)
-            self.target_policy.load_state_dict(self.policy.state_dict())
-            self.target_policy.set_training_mode(False)
-            self.target_policy.requires_grad_(False)
+            target.load_state_dict(self.policy.state_dict())
+            target.set_training_mode(False)
+            target.requires_grad_(False)
+            self.target_policy = target
         if self.replay_buffer is None:
             buffer_kwargs = {"max_episode_steps": self._max_episode_steps(), **self.replay_buffer_kwargs}
             self.replay_buffer = SequenceReplayBuffer(
@@ -466,8 +467,8 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             reward_,
             dones,
             infos,
-            rnn_state=state_arrays(self._next_rollout_state),
-            episode_start=self._last_episode_starts,
+            rnn_state=tuple(state_arrays(self._next_rollout_state)),
+            episode_start=self._last_episode_starts,  # type: ignore[arg-type]
             behaviour_log_prob=self._behaviour_log_prob,
         )
         self._last_obs = new_obs  # type: ignore[assignment]
@@ -819,4 +820,4 @@ def total_norm(tensors: Sequence[th.Tensor]) -> th.Tensor:
     """
     if not tensors:
         return th.zeros(())
-    return th.linalg.vector_norm(th.stack(th._foreach_norm(tensors)))
+    return th.linalg.vector_norm(th.stack(th._foreach_norm(list(tensors))))
