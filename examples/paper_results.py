@@ -9,7 +9,7 @@ ReMASTER's defaults, ``docs/results.md``, from the runs at the authors' replay::
 
 and the page of the port's replay (the defaults before 2026-12-22), with the reliability study::
 
-    python examples/paper_results.py --results results/protocol --out docs/results_port_replay \
+    python examples/paper_results.py --results results/protocol --allow-overrides --out docs/results_port_replay \
         --doc docs/results_port_replay.md --discussion docs/results_port_replay_discussion.md
 
 The runs themselves come from the project's resumable sweep (about 1.5 h per agent and core)::

@@ -99,8 +99,8 @@ class ReMASTERPolicy(BasePolicy):
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
-        input_dim = int(np.prod(self.observation_space.shape))
-        action_dim = int(np.prod(self.action_space.shape))
+        input_dim = int(np.prod(self.observation_space.shape or ()))  # Box spaces (checked in __init__)
+        action_dim = int(np.prod(self.action_space.shape or ()))
         if self.rnn_type == "mtsrnn":
             self.core = MTSRNN(
                 input_dim,
@@ -128,8 +128,9 @@ class ReMASTERPolicy(BasePolicy):
                 else:
                     head.weight.zero_()
                     head.bias.zero_()
-        self.critic_optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
-        self.actor_optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        optimizer_class: Any = self.optimizer_class  # any torch optimiser, with a learning rate
+        self.critic_optimizer = optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.actor_optimizer = optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
         #: Where the core's computations run, chosen here and on every move (``_apply``)
         self.backend: CoreBackend = make_backend(self.core, self.action_head.weight.device, self.cpu_kernels)
         self._parameter_list_cache = self._make_parameter_list()
@@ -259,6 +260,7 @@ class ReMASTERPolicy(BasePolicy):
         values_all, means_all = self.heads(level_outputs)  # every block at once (cheaper than slices)
         next_values = values_all[:, 1:, n_seq : 2 * n_seq]
         if next_start_states is not None:  # V(s_t+1) at step t of a pass started after the first step
+            assert next_start_stored is not None
             stored = next_start_stored.view(1, 1, n_seq)
             next_values = th.where(stored, values_all[:, :-1, n_seq : 2 * n_seq], next_values)
         training = None if not with_training_pass else slice(0, n_seq) if shared else slice(2 * n_seq, None)
@@ -328,11 +330,11 @@ class ReMASTERPolicy(BasePolicy):
                 raise ValueError("level_outputs can only be given to a policy with hand_backward")
             values, means, _ = self.forward_sequence(observations, state, noise=noise)
             losses = list(losses_fn(values, means))
-            grads = [
+            autograd: list[list[th.Tensor | None]] = [
                 list(th.autograd.grad(loss, params, retain_graph=k < len(losses) - 1, allow_unused=True))
                 for k, loss in enumerate(losses)
             ]
-            return [loss.detach() for loss in losses], grads
+            return [loss.detach() for loss in losses], autograd
 
         saved = None
         with th.no_grad():
@@ -407,7 +409,7 @@ class ReMASTERPolicy(BasePolicy):
                 # value_l = c_l w_l^T + b_l
                 flat_grad = value_grad[level].reshape(1, rows)
                 grads += [flat_grad @ flat_output, flat_grad.sum(1)]
-                output_grads[level][k].addcmul_(value_grad[level].unsqueeze(-1), head.weight)
+                output_grads[level][k].addcmul_(value_grad[level].unsqueeze(-1), head.weight)  # type: ignore[arg-type]
             if mean_grad is None:
                 grads += [None, None]
             else:  # mean = tanh(c_1 W^T + b)
@@ -453,6 +455,7 @@ class ReMASTERPolicy(BasePolicy):
             if training is None or training.training_outputs is None:
                 raise ValueError("hand_backward needs the replay's training pass (training=...)")
             values, means = training.training_values, training.training_means
+            assert values is not None and means is not None
             losses, value_grads, mean_grads = head_gradients(values, means)
             grads = self.gradients_from_heads(
                 observations, state, training.training_outputs, means, value_grads, mean_grads, training.training_saved
@@ -589,6 +592,9 @@ class ReMASTERPolicy(BasePolicy):
         """
         self.set_training_mode(False)
         obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        assert isinstance(obs_tensor, th.Tensor)  # a Box observation space
+        space = self.action_space
+        assert isinstance(space, spaces.Box)
         n_envs = obs_tensor.shape[0]
         if state is None:
             state_tensors = self.initial_state(n_envs)
@@ -601,8 +607,8 @@ class ReMASTERPolicy(BasePolicy):
         starts = th.as_tensor(np.asarray(episode_start, dtype=np.float32).reshape(n_envs), device=self.device)
         with th.no_grad():
             actions, new_state = self._predict(obs_tensor, state_tensors, starts, deterministic)
-        actions_np = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
-        actions_np = np.clip(self.unscale_action(actions_np), self.action_space.low, self.action_space.high)
+        actions_np = actions.cpu().numpy().reshape((-1, *space.shape))
+        actions_np = np.clip(self.unscale_action(actions_np), space.low, space.high)
         if not vectorized_env:
             actions_np = actions_np.squeeze(axis=0)
         return actions_np, tuple(tensor.cpu().numpy() for tensor in new_state)
