@@ -35,6 +35,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from remaster_lab.experiments.run_dir import (
     COMPARED_CONFIG_KEYS,
+    config_differences,
     config_value,
     count_rows,
     extends_protocol,
@@ -204,12 +205,10 @@ class Checkpoints:
         identity = read_json(self.path(state, IDENTITY_FILE))
         if identity is None:
             return
-        differences = [key for key in COMPARED_CONFIG_KEYS if identity.get(key) != config_value(config, key)]
+        differences = config_differences(identity, config)  # "stored": the checkpoint's
         if not differences or extends_protocol(identity, config):
             return
-        details = "; ".join(
-            f"{key}: checkpoint {identity.get(key)!r}, run {config_value(config, key)!r}" for key in differences
-        )
+        details = "; ".join(differences)
         raise ValueError(
             f"the checkpoint in {self.root / state.dir} belongs to a run with other settings ({details}); "
             "use another checkpoint root, or delete that checkpoint to start the run over"

@@ -37,7 +37,7 @@ from remaster_lab.experiments.reliability import (
     phase1_success,
     stop_at_collapse,
 )
-from remaster_lab.experiments.run_dir import REPLAY_DEFAULTS, RunDir, RunLockedError, count_rows
+from remaster_lab.experiments.run_dir import REPLAY_DEFAULTS, RunDir, RunLockedError
 from remaster_lab.experiments.runner import run_experiment
 from remaster_lab.reporting.runs import load_training_scalars
 from remaster_lab.reporting.statistics import FINAL_EPISODES, final_success, rank_test
@@ -136,11 +136,6 @@ def run_commits(run_dir: RunDir) -> list[str]:
     return list(dict.fromkeys(commits)) or ["unrecorded"]
 
 
-def abandoned_attempts(run_dir: RunDir) -> list[int]:
-    """The rows (episodes) of each abandoned attempt's log, oldest first."""
-    return [count_rows(path) for path in run_dir.abandoned_logs()]
-
-
 #: Runs of an arm made before the study, on an earlier commit, that count under the study's rule (a
 #: seeded rerun on the study's commit gave the same ``episodes.csv``): arm -> (their folder, relative to
 #: the study's root, and why they count). Seeds the study ran itself take their own run.
@@ -192,7 +187,7 @@ def summarize(root: Path, last: int = FINAL_EPISODES) -> list[dict[str, Any]]:
                     "first_collapse_episode": collapses[0].end if collapses else "",
                     "data_age_episodes": f"{np.nanmean(age):.0f}" if age.size else "",
                     "stored_transitions_end": f"{content[-1]:.0f}" if content.size else "",
-                    "abandoned_attempts": " ".join(str(rows) for rows in abandoned_attempts(run_dir)),
+                    "abandoned_attempts": " ".join(str(logged) for logged, _ in run_dir.abandoned_attempts()),
                 }
             )
     return rows

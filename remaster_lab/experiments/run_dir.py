@@ -227,6 +227,16 @@ def config_phases(config: Mapping[str, Any] | None) -> list[Any]:
     return plain((config or {}).get("protocol") or {}).get("phases", [])
 
 
+def config_differences(stored: Mapping[str, Any], config: Mapping[str, Any]) -> list[str]:
+    """The compared settings (``COMPARED_CONFIG_KEYS``) in which ``config`` differs from ``stored``,
+    each as ``"key: stored <value>, now <value>"``."""
+    return [
+        f"{key}: stored {config_value(stored, key)!r}, now {config_value(config, key)!r}"
+        for key in COMPARED_CONFIG_KEYS
+        if config_value(stored, key) != config_value(config, key)
+    ]
+
+
 def extends_protocol(stored: Mapping[str, Any], config: Mapping[str, Any]) -> bool:
     """Whether ``config`` only adds phases after the stored run's, all else equal."""
     others = [key for key in COMPARED_CONFIG_KEYS if key != "protocol"]
@@ -345,9 +355,19 @@ class RunDir:
                     found[int(match.group(1))] = entry
         return dict(sorted(found.items()))
 
-    def abandoned_log(self) -> Path:
-        """A new path to keep ``episodes.csv`` at before a restart cuts it (``episodes.csv.abandoned-<time>``)."""
-        return unique_abandoned_path(self.root)
+    def abandoned_attempts(self) -> list[tuple[int, int]]:
+        """Per abandoned attempt, oldest first: the episodes its log holds, and how many of the last
+        of them the restart cut (those after the rows it shares with today's ``episodes.csv``)."""
+        def complete_rows(path: Path) -> list[str]:
+            return [line for line in path.read_text().splitlines(keepends=True)[1:] if line.endswith("\n")]
+
+        kept = complete_rows(self.episodes_path) if self.episodes_path.exists() else []
+        attempts = []
+        for path in self.abandoned_logs():
+            rows = complete_rows(path)
+            shared = next((i for i, (a, b) in enumerate(zip(rows, kept)) if a != b), min(len(rows), len(kept)))
+            attempts.append((len(rows), len(rows) - shared))
+        return attempts
 
     def abandoned_logs(self) -> list[Path]:
         """The episode logs of the attempts abandoned so far, oldest first."""
@@ -394,13 +414,9 @@ class RunDir:
         stored = json.loads(self.config_path.read_text())
         if extends_protocol(stored, config):
             return "extend"
-        differences = [
-            key for key in COMPARED_CONFIG_KEYS if config_value(stored, key) != config_value(config, key)
-        ]
+        differences = config_differences(stored, config)
         if differences:
-            details = "; ".join(
-                f"{key}: stored {config_value(stored, key)!r}, now {config_value(config, key)!r}" for key in differences
-            )
+            details = "; ".join(differences)
             raise ValueError(
                 f"{self.root} holds a run with other settings ({details}). Use another --out, or delete the "
                 "directory to start over."

@@ -388,11 +388,10 @@ class _Run:
             and self.run_dir.phase_model(phase.index).exists()
         ]
         if not finished:
-            kept = self.run_dir.abandoned_log()
-            os.replace(self.run_dir.episodes_path, kept)
+            # the episode log, opened at 0 rows, keeps the whole log beside before it empties it
             warnings.warn(
                 f"{self.run_dir}: no checkpoint and no finished phase to resume from; starting over "
-                f"(the {log['phase'].size} episodes logged so far are kept in {kept.name})",
+                f"(the {log['phase'].size} episodes logged so far are kept as episodes.csv.abandoned-<time>)",
                 stacklevel=2,
             )
             return None

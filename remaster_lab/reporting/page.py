@@ -201,18 +201,11 @@ def _success_section(report: PaperResults) -> list[str]:
 
 def _abandoned_lines(runs: Sequence[RunData]) -> list[str]:
     """The attempts each run abandoned (a restart from an earlier point), whose logs are kept beside it."""
-    def attempt(path: Path, kept: list[str]) -> str:
-        lines = path.read_text().splitlines()[1:]
-        shared = next((i for i, (a, b) in enumerate(zip(lines, kept)) if a != b), min(len(lines), len(kept)))
-        return f"{len(lines):,} logged, the last {len(lines) - shared:,} cut"
-
     found = []
     for run in runs:
-        run_dir = RunDir(run.run_dir)
-        kept = run_dir.episodes_path.read_text().splitlines()[1:]
-        attempts = [attempt(path, kept) for path in run_dir.abandoned_logs()]
+        attempts = RunDir(run.run_dir).abandoned_attempts()
         if attempts:
-            found.append((run, attempts))
+            found.append((run, [f"{logged:,} logged, the last {cut:,} cut" for logged, cut in attempts]))
     if not found:
         return ["\nNo run has an abandoned attempt (a restart that cut logged episodes).\n"]
     lines = [

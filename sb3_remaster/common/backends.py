@@ -60,10 +60,11 @@ class WindowPass(NamedTuple):
     saved: Any = None
 
     def block(self, steps: slice, columns: slice) -> WindowPass:
-        """The pass of some steps of some columns (a block of the replay: the training pass)."""
+        """The pass of some steps of some columns (a block of the replay: the training pass), without
+        a final state (the whole pass's is not the block's)."""
         saved = None if self.saved is None else self.saved.block(steps, columns)
         outputs = tuple(output[steps, columns] for output in self.outputs)
-        return WindowPass(outputs, self.final_state, saved)
+        return WindowPass(outputs, (), saved)
 
 
 class CoreBackend:

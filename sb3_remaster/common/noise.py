@@ -5,6 +5,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from sb3_remaster.common.kernels import ou_exploration_kernel
+
 
 def gaussian_log_prob(deviation: Any, std: float) -> Any:
     """
@@ -55,6 +57,8 @@ class AnnealedOUNoise:
         self.clip = clip
         self.rng = rng
         self.noise = np.zeros((n_envs, action_dim))
+        #: ``_compiled_constants``' last result, with what it was made from
+        self._constants: tuple | None = None
 
     def __call__(self, scale: float, episode_starts: np.ndarray) -> np.ndarray:
         """
@@ -101,8 +105,26 @@ class AnnealedOUNoise:
     def _compiled_step(
         self, means: np.ndarray, episode_starts: np.ndarray, scale: float, std: float, low: np.ndarray, high: np.ndarray
     ) -> Exploration:
-        from sb3_remaster.common.kernels import ou_exploration_kernel
+        coefs, low64, span = self._compiled_constants(scale, std, low, high)
+        xi = self.rng.standard_normal(self.noise.shape)
+        # Fresh outputs every step: the caller keeps the actions, the process the noise
+        out, log_prob = np.empty((4, *xi.shape)), np.empty(xi.shape[0])
+        counts = np.zeros(2, dtype=np.int64)
+        ou_exploration_kernel(means, xi, self.noise, episode_starts, coefs, low64, span, out, log_prob, counts)
+        if xi.shape[1] > 2:  # gaussian_log_prob's sum of the terms: numpy's summation order
+            log_prob = out[2].sum(-1) - coefs[5]
+        self.noise = out[0]
+        return Exploration(out[3], out[1], log_prob, int(counts[0]))
 
+    def _compiled_constants(
+        self, scale: float, std: float, low: np.ndarray, high: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The kernel's coefficients and bounds, made again only when the amplitude (once per episode),
+        the process's parameters or the bounds change: acting runs this every step."""
+        key = (scale, std, self.theta, self.clip)
+        cached = self._constants
+        if cached is not None and cached[0] == key and cached[1] is low and cached[2] is high:
+            return cached[3]
         coefs = np.array(
             [
                 1.0 - self.theta,
@@ -113,16 +135,7 @@ class AnnealedOUNoise:
                 low.shape[0] * math.log(std),
             ]
         )
-        xi = self.rng.standard_normal(self.noise.shape)
-        # Fresh outputs every step: the caller keeps the actions, the process the noise; high - low
-        # in the space's dtype, as unscale_action subtracts them (float64 holds both exactly)
-        out, log_prob = np.empty((4, *xi.shape)), np.empty(xi.shape[0])
-        counts = np.zeros(2, dtype=np.int64)
-        span = (high - low).astype(np.float64)
-        ou_exploration_kernel(
-            means, xi, self.noise, episode_starts, coefs, low.astype(np.float64), span, out, log_prob, counts
-        )
-        if xi.shape[1] > 2:  # gaussian_log_prob's sum of the terms: numpy's summation order
-            log_prob = out[2].sum(-1) - coefs[5]
-        self.noise = out[0]
-        return Exploration(out[3], out[1], log_prob, int(counts[0]))
+        # high - low in the space's dtype, as unscale_action subtracts them (float64 holds both exactly)
+        constants = (coefs, low.astype(np.float64), (high - low).astype(np.float64))
+        self._constants = (key, low, high, constants)
+        return constants

@@ -514,8 +514,7 @@ class ReMASTERPolicy(BasePolicy):
 
     def __getstate__(self) -> dict[str, Any]:
         # The backend holds views of the parameters: a copy or a pickle makes its own (__setstate__)
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
-        state = dict(state)
+        state = self.__dict__.copy()
         state.pop("backend", None)
         return state
 

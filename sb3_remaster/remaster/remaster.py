@@ -577,6 +577,8 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         seq_len, n_seq = mask.shape
         # Fresh neuronal noise for the three passes (targets A and B, training), drawn at once
         noise = policy.core.draw_noise(seq_len + 1, 3 * n_seq, self.device)
+        # The training pass's block of it: the window's steps, the last n_seq columns
+        training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
         if self.target_policy is None:
             # The training pass joins the target passes in one batched no-grad pass
             replay = policy.replay(
@@ -595,7 +597,6 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
                 [None if n is None else n[:, : 2 * n_seq] for n in noise],
                 **self._pass_b_start(data),
             )
-            training_noise = [None if n is None else n[:-1, 2 * n_seq :] for n in noise]
             replay = replay._replace(**policy.training_pass(data.observations, data.initial_states, training_noise))
         targets = self.targets_from_replay(data, replay)
         terms: list[update.Losses] = []
@@ -611,7 +612,7 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             data.initial_states,
             head_gradients,
             training=replay,
-            noise=[None if n is None else n[:-1, 2 * n_seq :] for n in noise],
+            noise=training_noise,
         )
         diagnostics = terms[-1]
         if not (math.isfinite(critic_loss.item()) and math.isfinite(actor_loss.item())):
@@ -799,7 +800,6 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             "_ou_noise",
             "_behaviour_log_prob",
             "_noise_levels_cache",
-            "_exploration_cache",
             "target_policy",
         ]
 
