@@ -2,10 +2,11 @@
 Where an update's time goes, at the paper's settings, one torch thread.
 
 First the update's parts, each timed on its own through the public pieces an update is made of
-(median of ``--updates`` calls): replay sampling, the neuronal noise, the no-grad replay passes,
+(median of ``--updates`` calls) of the unfused update: replay sampling, the neuronal noise, the no-grad replay passes,
 the targets, the heads and losses with the core's backward (and the core's backward alone), and
-the two optimiser steps, beside a whole ``train()`` update; for the compiled CPU kernels (the
-default on the CPU) and for ``cpu_kernels=False`` (PyTorch throughout) in the same run.
+the two optimiser steps, beside a whole ``train()`` update; for the compiled CPU kernels and for
+``cpu_kernels=False`` (PyTorch throughout) in the same run; and the fused update (one compiled call
+per update, ``common.fused_update``: the default on the CPU) as a whole.
 
 Then the torch profiler over updates of the PyTorch path: the operators by self CPU time and their
 calls per update (counting the calls an operator makes inside another, such as the ``mm`` inside
@@ -99,7 +100,12 @@ def update_parts_ms(model, repeats: int) -> dict[str, float]:
         "both optimiser steps": optimizer_steps,
         "whole update (train, 1 step)": lambda: model.train(gradient_steps=1, batch_size=batch_size),
     }
+    model.fused_update = False  # the parts above are the unfused update's
     result = {name: 1e3 * timed(fn, repeats) for name, fn in parts.items()}
+    model.fused_update = None
+    if model.policy.fused_update() is not None:  # one compiled call (the default on the CPU kernels)
+        whole = parts["whole update (train, 1 step)"]
+        result["whole update, fused"] = 1e3 * timed(whole, repeats)
     with th.no_grad():  # leave the weights as they were
         for param, value in zip(params, snapshot):
             param.copy_(value)
@@ -118,12 +124,15 @@ def main() -> None:
     with_pytorch = update_parts_ms(model, args.updates)
     print(f"{'part of an update (ms, median)':40s} {'kernels':>10s} {'PyTorch':>10s}")
     for name in with_kernels:
-        print(f"{name:40s} {with_kernels[name]:10.3f} {with_pytorch[name]:10.3f}")
+        pytorch_ms = f"{with_pytorch[name]:10.3f}" if name in with_pytorch else f"{'-':>10s}"
+        print(f"{name:40s} {with_kernels[name]:10.3f} {pytorch_ms}")
+    fused_over_pytorch = with_pytorch["whole update (train, 1 step)"] / with_kernels["whole update, fused"]
+    print(f"{'fused over PyTorch (whole update)':40s} {fused_over_pytorch:10.2f}x")
     listed = [name for name in with_kernels if not name.startswith(" ") and not name.startswith("whole")]
     print(f"{'sum of the parts':40s} {np.sum([with_kernels[n] for n in listed]):10.3f}"
           f" {np.sum([with_pytorch[n] for n in listed]):10.3f}\n")
 
-    def update() -> None:
+    def update() -> None:  # of the PyTorch path (the fused update has no operators to list)
         model.train(gradient_steps=1, batch_size=model.batch_size)
 
     for _ in range(20):  # warm-up

@@ -6,8 +6,9 @@ Training speed of ReMASTER against SB3 peers and a plain-PyTorch reference updat
 Everything runs on SequentialTargets-v0 with one torch thread. Figures from different runs or
 machines are not comparable; compare the ratios inside one run. ``--quick`` finishes within ~60 s.
 
-Measured (ReMASTER on the compiled CPU kernels, the default on the CPU, beside ``cpu_kernels=False``,
-PyTorch throughout, the path before the kernels):
+Measured (ReMASTER on the compiled CPU kernels with the fused update, the default on the CPU, beside
+``fused_update=False``, the kernels with the update in parts, and ``cpu_kernels=False``, PyTorch
+throughout, the path before the kernels and on CUDA):
 - training throughput (env steps per second inside ``learn``, the warm-up excluded) of ReMASTER
   (MTSRNN at the paper's settings), ReMASTER with the LSTM core, SB3 SAC (MlpPolicy, defaults) and
   sb3-contrib RecurrentPPO (MlpLstmPolicy, defaults);
@@ -207,6 +208,8 @@ def main() -> None:
     report(
         "remaster_steps_per_s", training_throughput(ReMASTER("MtsrnnPolicy", ENV_ID, seed=0), 2560, steps), "steps/s"
     )
+    unfused = ReMASTER("MtsrnnPolicy", ENV_ID, seed=0, fused_update=False)
+    report("remaster_unfused_steps_per_s", training_throughput(unfused, 2560, steps), "steps/s  (fused_update=False)")
     pytorch = ReMASTER("MtsrnnPolicy", ENV_ID, seed=0, policy_kwargs=dict(cpu_kernels=False))
     report("remaster_pytorch_steps_per_s", training_throughput(pytorch, 2560, steps), "steps/s  (cpu_kernels=False)")
     lstm = ReMASTER("MtsrnnPolicy", ENV_ID, policy_kwargs=dict(rnn_type="lstm"), seed=0)
@@ -215,6 +218,7 @@ def main() -> None:
     ppo = RecurrentPPO("MlpLstmPolicy", ENV_ID, seed=0)
     report("recurrent_ppo_steps_per_s", training_throughput(ppo, 0, 512 if args.quick else 4096), "steps/s")
     results["remaster_over_sac"] = results["remaster_steps_per_s"] / results["sac_steps_per_s"]
+    results["remaster_unfused_over_sac"] = results["remaster_unfused_steps_per_s"] / results["sac_steps_per_s"]
     results["remaster_pytorch_over_sac"] = results["remaster_pytorch_steps_per_s"] / results["sac_steps_per_s"]
     # 8 envs: acting is batched, and (SB3's train_freq counts VecEnv steps) one update per 16 env
     # steps instead of 2, so this changes the replay ratio; gradient_steps=8 would keep it
@@ -224,6 +228,9 @@ def main() -> None:
     # One update, against the plain reference on the same shapes
     model = filled_remaster()
     report("update_ms", update_ms(model, repeats), "ms")
+    model.fused_update = False
+    report("update_unfused_ms", update_ms(model, repeats), "ms  (fused_update=False)")
+    model.fused_update = None
     model.policy.set_cpu_kernels(False)
     report("update_pytorch_ms", update_ms(model, repeats), "ms  (cpu_kernels=False)")
     report("reference_update_ms", reference_update_ms(model, (100, 50), repeats), "ms")
@@ -267,8 +274,9 @@ def main() -> None:
         print(f"update_ms level_sizes={str(sizes):11s} {ms:10.2f} ms", flush=True)
 
     print(
-        f"\nReMASTER/SAC throughput {results['remaster_over_sac']:.1f}x ({results['remaster_pytorch_over_sac']:.1f}x "
-        f"with cpu_kernels=False), update {results['update_speedup']:.1f}x faster than the plain reference; "
+        f"\nReMASTER/SAC throughput {results['remaster_over_sac']:.1f}x ({results['remaster_unfused_over_sac']:.1f}x "
+        f"with fused_update=False, {results['remaster_pytorch_over_sac']:.1f}x with cpu_kernels=False), "
+        f"update {results['update_speedup']:.1f}x faster than the plain reference; "
         f"{results['machine']}"
     )
     if args.json:

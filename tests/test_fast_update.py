@@ -127,6 +127,7 @@ def test_fast_update_step_equals_reference_step():
             buffer_size=2000,
             batch_size=4,
             seed=0,
+            fused_update=False,  # the same neuronal noise draws in both (the fused update has its own)
             policy_kwargs=dict(fast_backward=fast),
         )
         assert model.policy.hand_backward == fast
@@ -207,11 +208,12 @@ def test_kernels_give_pytorchs_replay_and_gradients_in_float64(policy_kwargs):
 
 
 def pytorch_and_kernel_models(dtype, **policy_kwargs):
-    """Two small trained models, cpu_kernels=False then True, in ``dtype`` (weights not yet shared)."""
+    """Two small trained models, cpu_kernels=False then True (the update in parts, as PyTorch's:
+    ``test_fused_update.py`` compares the fused one), in ``dtype`` (weights not yet shared)."""
     models = []
     for kernels in (False, True):
         model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=50, buffer_size=2000, batch_size=4,
-                         seed=0, policy_kwargs=dict(cpu_kernels=kernels, **policy_kwargs))
+                         seed=0, fused_update=False, policy_kwargs=dict(cpu_kernels=kernels, **policy_kwargs))
         model.learn(total_timesteps=300)  # past the default replay's 153 held-back rows
         model.policy.to(dtype)
         models.append(model)

@@ -547,17 +547,20 @@ def test_targets_from_target_network():
 
 AUTOGRAD = dict(policy_kwargs=dict(fast_backward=False))
 STEP_CASES = {
-    "mtsrnn-fast": dict(),
+    "mtsrnn-fast": dict(),  # the fused update (one compiled call), the default on the CPU kernels
+    "mtsrnn-unfused": dict(fused_update=False),  # the kernels' passes and backward, the rest in PyTorch
     "mtsrnn-autograd": dict(AUTOGRAD),
     "mtsrnn-fast-singlev-gammas": dict(single_value=True, gamma=(0.5, 0.9)),
     "mtsrnn-autograd-singlev-gammas": dict(single_value=True, gamma=(0.5, 0.9), **AUTOGRAD),
     "mtsrnn-fast-target-net-clip": dict(target_tau=0.3, actor_target_clip=0.6),
+    "mtsrnn-unfused-target-net-clip": dict(target_tau=0.3, actor_target_clip=0.6, fused_update=False),
     "mtsrnn-fast-grad-clip": dict(max_grad_norm=1.0),  # clips the critic gradient (norm ~2), not the actor
     "lstm": dict(rnn_type="lstm"),  # on the CPU kernels, the hand-written backward
     "lstm-pytorch": dict(rnn_type="lstm", policy_kwargs=dict(cpu_kernels=False)),  # nn.LSTM and autograd
 }
 if "first_step_states" in SequenceReplayBufferSamples._fields:  # the original's pass B, where there is one
     STEP_CASES["mtsrnn-fast-original-pass-b"] = dict(pass_b_from_stored_state=True)
+    STEP_CASES["mtsrnn-unfused-original-pass-b"] = dict(pass_b_from_stored_state=True, fused_update=False)
     STEP_CASES["mtsrnn-autograd-original-pass-b"] = dict(pass_b_from_stored_state=True, **AUTOGRAD)
 LRS = dict(critic=2e-3, actor=5e-3)  # distinct, and the actor's the larger: a swap shows
 
@@ -570,6 +573,10 @@ def step_setup(case, episode=700):
         mean_bias=(1.9, -0.2), **kwargs  # some means saturated (|pre-tanh| > 2), for the statistics
     )
     kwargs.pop("policy_kwargs", None)
+    kwargs.pop("fused_update", None)
+    # The fused update runs wherever it can: the MTSRNN on the kernels with its backward by hand
+    fused = "mtsrnn-fast" in case
+    assert (getattr(model, "_fused_update", lambda: None)() is not None) == fused, case
     cfg = oracle_config(rnn_type, episode=episode, rho_max=4.0, **kwargs)
     P = plain_params(model)
     batches = [make_batch(P, cfg, seed=10), make_batch(P, cfg, seed=11)]
@@ -624,7 +631,7 @@ def test_train_matches_oracle(case):
         assert logged[f"train/value_loss_level_{level + 1}"] == pytest.approx(want, rel=1e-10)
 
 
-@pytest.mark.parametrize("case", ["mtsrnn-fast", "mtsrnn-autograd", "lstm", "lstm-pytorch"])
+@pytest.mark.parametrize("case", ["mtsrnn-fast", "mtsrnn-unfused", "mtsrnn-autograd", "lstm", "lstm-pytorch"])
 def test_gradient_step_matches_oracle(case):
     """The per-update entry point on its own, at the optimisers' current rates (set here as
     ``train`` sets them), and every statistic it returns; with two different global seeds, for

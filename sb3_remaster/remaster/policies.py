@@ -11,6 +11,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from sb3_remaster.common.backends import CoreBackend, WindowPass, make_backend
+from sb3_remaster.common.fused_update import MTSRNNFusedUpdate, fused_update_unavailable
 from sb3_remaster.common.optim import RMSpropTF
 from sb3_remaster.common.recurrent_cores import MTSRNN, LSTMCore, RecurrentCore, parameters_replaced_after_load
 from sb3_remaster.common.type_aliases import ReplayOutputs, RNNState
@@ -493,6 +494,21 @@ class ReMASTERPolicy(BasePolicy):
         by_module = [*self.core.parameters(), *self.value_heads.parameters(), *self.action_head.parameters()]
         return params, len(params) == len(by_module) and all(a is b for a, b in zip(params, by_module))
 
+    def fused_update(self, trained: bool = True) -> MTSRNNFusedUpdate | None:
+        """
+        The whole update as one compiled call (``common.fused_update``), made once per set of
+        Parameters, or None where this policy cannot run it (``fused_update_unavailable`` says why).
+
+        :param trained: False for a target network (its optimisers are not stepped).
+        """
+        fused = self.__dict__.get("_fused_update_cache")
+        if fused is not None and fused.trained == trained and fused.still_valid():
+            return fused
+        # Made again after a change (a frozen parameter, a new optimiser); None is not kept
+        fused = None if fused_update_unavailable(self, trained) is not None else MTSRNNFusedUpdate(self, trained)
+        self._fused_update_cache = fused
+        return fused
+
     def set_cpu_kernels(self, cpu_kernels: bool | None) -> None:
         """Choose the backend again, as ``cpu_kernels`` at construction would (e.g. to time both on one model)."""
         self.cpu_kernels = cpu_kernels
@@ -505,6 +521,7 @@ class ReMASTERPolicy(BasePolicy):
         weights with ``load_state_dict``)."""
         self._parameter_list_cache = self._make_parameter_list()
         self.backend = make_backend(self.core, self.action_head.weight.device, self.cpu_kernels)
+        self._fused_update_cache = None
 
     def _apply(self, fn, recurse=True):  # type: ignore[override]
         result = super()._apply(fn, recurse)
@@ -516,6 +533,7 @@ class ReMASTERPolicy(BasePolicy):
         # The backend holds views of the parameters: a copy or a pickle makes its own (__setstate__)
         state = self.__dict__.copy()
         state.pop("backend", None)
+        state.pop("_fused_update_cache", None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:

@@ -23,6 +23,14 @@ except ImportError:  # tqdm and rich come with the `extra` extra, as in SB3 (its
 
 from sb3_remaster.common.backends import state_arrays
 from sb3_remaster.common.buffers import SequenceReplayBuffer
+from sb3_remaster.common.fused_update import (
+    MTSRNNFusedUpdate,
+    fill_fused_config,
+    fused_config_size,
+    fused_stats,
+    fused_stats_size,
+    fused_update_unavailable,
+)
 from sb3_remaster.common.noise import AnnealedOUNoise
 from sb3_remaster.common.type_aliases import (
     ActingInputs,
@@ -120,6 +128,11 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         the authors' exactly; ``replay_buffer_kwargs=dict(pad_episodes=False, unsampled_newest=0),
         pass_b_from_stored_state=False`` is the port's replay (capacity counts real transitions,
         every row sampled), which collapsed on 3 of 6 phase-1 seeds against the authors' 0 of 6.
+    :param fused_update: Run each update as one compiled call (``common.fused_update``): the MTSRNN
+        on the CPU kernels with ``fast_backward`` and the RMSpropTF optimisers, where
+        ``_on_gradient_step`` is not overridden. ``None`` (default): wherever it can run; ``True``:
+        an error says why where it cannot; ``False``: never. The same update, term by term, but its
+        neuronal noise comes from its own generator: a seeded run differs from one with ``False``.
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
         (the authors' code's ``--singlev``).
@@ -187,6 +200,7 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         actor_target_clip: float = math.inf,
         target_tau: float = 1.0,
         pass_b_from_stored_state: bool = True,
+        fused_update: bool | None = None,
         single_value: bool = False,
         critic_loss_scale: float = 1.5,
         actor_loss_scale: float = 0.5,
@@ -240,6 +254,7 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         self.actor_target_clip = actor_target_clip
         self.target_tau = target_tau
         self.pass_b_from_stored_state = pass_b_from_stored_state
+        self.fused_update = fused_update
         self.single_value = single_value
         self.critic_loss_scale = critic_loss_scale
         self.actor_loss_scale = actor_loss_scale
@@ -255,6 +270,7 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         self._schedule_start_episode = 0
         self._warmup_start_timestep = 0
         self._n_updates = 0
+        self._fused_config: np.ndarray | None = None
         if _init_setup_model:
             self._setup_model()
 
@@ -278,6 +294,8 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         if not (isinstance(self.target_tau, (int, float)) and 0.0 < self.target_tau <= 1.0):
             raise ValueError(f"target_tau must be in (0, 1] (1.0: no target network), got {self.target_tau}")
         self._check_noise_schedules()
+        if self.fused_update not in (None, True, False):
+            raise ValueError(f"fused_update must be None, True or False, got {self.fused_update!r}")
         if not self.behaviour_std_eps > 0.0:
             raise ValueError(f"behaviour_std_eps must be > 0, got {self.behaviour_std_eps}")
         if not (self.action_noise_scale + self.action_noise_floor) > 0.0:
@@ -304,6 +322,8 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             target.set_training_mode(False)
             target.requires_grad_(False)
             self.target_policy = target
+        if self.fused_update:  # asked for: say now where it cannot run
+            self._fused_update()
         if self.replay_buffer is None:
             buffer_kwargs = {"max_episode_steps": self._max_episode_steps(), **self.replay_buffer_kwargs}
             self.replay_buffer = SequenceReplayBuffer(
@@ -572,6 +592,9 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         :param data: Windows from the replay buffer.
         :return: The update's statistics.
         """
+        fused = self._fused_update()
+        if fused is not None:
+            return self._fused_gradient_step(fused, data)
         policy = self.policy
         mask = data.mask
         seq_len, n_seq = mask.shape
@@ -651,6 +674,68 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             )
         self._on_gradient_step(data, targets, stats, replay)
         return stats
+
+    def _fused_update_unavailable(self) -> str | None:
+        """Why the fused update cannot run here (None: it can)."""
+        if type(self)._on_gradient_step is not ReMASTER._on_gradient_step:
+            return "_on_gradient_step is overridden (the fused update has no replay passes to give it)"
+        for name, network, trained in (("policy", self.policy, True), ("target network", self.target_policy, False)):
+            reason = None if network is None else fused_update_unavailable(network, trained)
+            if reason is not None:
+                return f"{reason} ({name})"
+        return None
+
+    def _fused_update(self) -> MTSRNNFusedUpdate | None:
+        """The policy's fused update where this update can run it (``fused_update``), else None."""
+        if self.fused_update is False:
+            return None
+        fused = self.policy.fused_update()  # made once per set of Parameters
+        target_ok = self.target_policy is None or self.target_policy.fused_update(trained=False) is not None
+        if fused is not None and target_ok and type(self)._on_gradient_step is ReMASTER._on_gradient_step:
+            return fused
+        if self.fused_update:
+            raise ValueError(f"fused_update=True, but the fused update cannot run: {self._fused_update_unavailable()}")
+        return None
+
+    def _fused_gradient_step(
+        self, fused: MTSRNNFusedUpdate, data: SequenceReplayBufferSamples, noise: np.ndarray | None = None
+    ) -> UpdateStats:
+        """
+        ``gradient_step`` as one compiled call (``common.fused_update.mtsrnn_update_kernel``).
+
+        :param fused: The policy's fused update.
+        :param data: The windows.
+        :param noise: Given neuronal noise (the kernel's ``noise``: the tests'), else drawn in the kernel.
+        """
+        n_levels = self.policy.core.n_levels
+        config = self._fused_config
+        if config is None or config.shape[0] != n_levels + fused_config_size():
+            config = self._fused_config = np.zeros(n_levels + fused_config_size())
+        fill_fused_config(
+            config,
+            self.level_gammas,
+            self.action_noise_amplitude + self.behaviour_std_eps,
+            self.rho_max,
+            self.single_value,
+            self.actor_target_clip,
+            self.critic_loss_scale,
+            self.actor_loss_scale,
+            self.max_grad_norm,
+        )
+        stats = np.empty(fused_stats_size(n_levels, self.action_space.shape[0]))  # type: ignore[index]
+        # This update's neuronal noise: a seed from torch's generator (saved with the run's state)
+        seed = int(th.randint(0, 2**62, (1,)).item())
+        target = None if self.target_policy is None else self.target_policy.fused_update(trained=False)
+        if self._pass_b_start(data) == {}:
+            data = data._replace(first_step_states=None, stored_next_start=None)
+        if fused(data, config, stats, target=target, seed=seed, noise=noise) != 0:
+            raise NonFiniteLossError(
+                f"ReMASTER stopped: non-finite loss (critic_loss={stats[0]}, actor_loss={stats[1]}) at update "
+                f"{self._n_updates}; the weights were not changed"
+            )
+        if self.target_policy is not None:
+            polyak_update(self.policy.parameters(), self.target_policy.parameters(), self.target_tau)
+        return fused_stats(stats, n_levels, self.policy.action_head.weight.dtype)
 
     def _on_gradient_step(
         self,
@@ -800,6 +885,7 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             "_ou_noise",
             "_behaviour_log_prob",
             "_noise_levels_cache",
+            "_fused_config",
             "target_policy",
         ]
 

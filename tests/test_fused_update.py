@@ -1,0 +1,187 @@
+"""
+The fused update (``sb3_remaster.common.fused_update``): one compiled call per update that equals
+the unfused update (the PyTorch backend's, the reference) with the same neuronal noise given, and
+its own noise generator. The oracle tests (``test_update_oracle.py``) run against it too: it is the
+default wherever it can run.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from scipy import stats
+
+from sb3_remaster import ReMASTER
+from sb3_remaster.common.fused_update import fill_standard_normal
+
+
+# ----- the generator ------------------------------------------------------------------------------
+def test_the_generator_draws_standard_normals():
+    draws = np.empty(1_000_000)
+    fill_standard_normal(draws, 12345)
+    assert abs(draws.mean()) < 5 * 1e-3  # 5 standard errors
+    assert abs(draws.var() - 1.0) < 5 * math.sqrt(2.0 / draws.size)
+    assert stats.kstest(draws, "norm").pvalue > 1e-3
+    # The tail beyond the ziggurat's R (sampled apart) and the wedges' range, at their probabilities
+    for edge in (3.442619855899, 2.0, 1.0):
+        want = 2.0 * stats.norm.sf(edge) * draws.size
+        assert abs((np.abs(draws) > edge).sum() - want) < 5 * math.sqrt(want), edge
+    assert abs(stats.skew(draws)) < 0.01 and abs(stats.kurtosis(draws)) < 0.02
+
+
+def test_the_generator_is_a_function_of_its_seed():
+    a, b, c = np.empty(1000), np.empty(1000), np.empty(1000, np.float32)
+    fill_standard_normal(a, 7)
+    fill_standard_normal(b, 7)
+    fill_standard_normal(c, 7)
+    assert np.array_equal(a, b)
+    np.testing.assert_allclose(c, a, rtol=1e-6)
+    fill_standard_normal(b, 8)
+    assert not np.allclose(a, b)
+    assert abs(np.corrcoef(a, b)[0, 1]) < 0.15
+
+
+# ----- the update equals the unfused one with the same noise --------------------------------------
+def trained_models(dtype, model_kwargs, policy_kwargs):
+    """The reference (PyTorch backend, autograd off the heads) and a fused model, same weights."""
+    models = []
+    for reference in (True, False):
+        kwargs = dict(cpu_kernels=False) if reference else {}
+        model = ReMASTER(
+            "MtsrnnPolicy", "SequentialTargets-v0", learning_starts=10_000, buffer_size=2000, batch_size=4, seed=0,
+            policy_kwargs=dict(**kwargs, **policy_kwargs), **model_kwargs,
+        )  # fmt: skip
+        model.learn(total_timesteps=300)  # collection only: past the default replay's held-back rows
+        model.policy.to(dtype)
+        if model.target_policy is not None:
+            model.target_policy.to(dtype)
+        models.append(model)
+    reference, fused = models
+    with th.no_grad():  # weights away from their initial values (zero biases)
+        for p in reference.policy.parameters():
+            p.add_(0.05 * th.randn_like(p))
+    fused.policy.load_state_dict(reference.policy.state_dict())
+    if reference.target_policy is not None:  # a target network apart from the trained one
+        with th.no_grad():
+            for p in reference.target_policy.parameters():
+                p.add_(0.05 * th.randn_like(p))
+        fused.target_policy.load_state_dict(reference.target_policy.state_dict())
+    assert reference.policy.fused_update() is None and fused.policy.fused_update() is not None
+    return reference, fused
+
+
+def in_dtype(data, dtype):
+    fields = ("observations", "actions", "next_observations", "dones", "rewards", "mask", "behaviour_log_probs")
+    changes = {name: getattr(data, name).to(dtype) for name in fields}
+    changes["initial_states"] = tuple(s.to(dtype) for s in data.initial_states)
+    if data.first_step_states is not None:
+        changes["first_step_states"] = tuple(s.to(dtype) for s in data.first_step_states)
+    return data._replace(**changes)
+
+
+def packed_noise(per_level, level_sizes, lead, dtype):
+    """The kernel's level-major noise from per-level tensors (None: a level without noise)."""
+    parts = [np.zeros(math.prod(lead) * size) if n is None else n.numpy().reshape(-1) for n, size in
+             zip(per_level, level_sizes)]  # fmt: skip
+    return np.concatenate(parts).astype(dtype)
+
+
+CASES = {
+    "paper": (dict(), dict()),
+    "three-levels-some-noise": (dict(), dict(level_sizes=(9, 6, 4), timescales=(1.0, 4.0, 16.0),
+                                             noise_std=(0.3, 0.0, 0.1))),  # fmt: skip
+    "no-noise": (dict(), dict(level_sizes=(20, 10), noise_std=0.0)),
+    "target-network": (dict(target_tau=0.3), dict(level_sizes=(20, 10))),
+    "single-value-clips": (dict(single_value=True, max_grad_norm=0.05, actor_target_clip=0.5),
+                           dict(level_sizes=(20, 10))),  # fmt: skip
+    "port-replay": (dict(pass_b_from_stored_state=False,
+                         replay_buffer_kwargs=dict(pad_episodes=False, unsampled_newest=0)),
+                    dict(level_sizes=(20, 10))),  # fmt: skip
+}
+
+
+@pytest.mark.parametrize("dtype, rtol", [(th.float64, 1e-9), (th.float32, 2e-4)])
+@pytest.mark.parametrize("case", list(CASES))
+def test_the_fused_update_equals_the_reference(case, dtype, rtol):
+    """Three updates on the same batches and noise: the weights, the optimisers' mean squares, the
+    target network and every statistic."""
+    model_kwargs, policy_kwargs = CASES[case]
+    reference, fused = trained_models(dtype, model_kwargs, policy_kwargs)
+    core = reference.policy.core
+    flat = th.nn.utils.parameters_to_vector
+    for step in range(3):
+        np.random.seed(step)
+        data = in_dtype(reference.replay_buffer.sample(4), dtype)
+        seq_len, n_seq = data.mask.shape
+        th.manual_seed(10 + step)
+        noise = [None if n is None else n.to(dtype) for n in core.draw_noise(seq_len + 1, 3 * n_seq)]
+        core.draw_noise = lambda *args, noise=noise: noise  # the reference's draw, in the model's dtype
+        want = reference.gradient_step(data)
+        given = packed_noise(noise, core.level_sizes, (seq_len + 1, 3 * n_seq), fused.policy.backend.theta.dtype)
+        got = fused._fused_gradient_step(fused.policy.fused_update(), data, noise=given)
+        th.testing.assert_close(flat(fused.policy.parameters()), flat(reference.policy.parameters()),
+                                rtol=rtol, atol=rtol * 1e-2)  # fmt: skip
+        for field in want._fields:
+            th.testing.assert_close(getattr(got, field), getattr(want, field).to(dtype), rtol=rtol * 10,
+                                    atol=rtol * 1e-2, msg=field)  # fmt: skip
+        if reference.target_policy is not None:
+            th.testing.assert_close(flat(fused.target_policy.parameters()), flat(reference.target_policy.parameters()),
+                                    rtol=rtol, atol=rtol * 1e-2)  # fmt: skip
+    for k in ("critic_optimizer", "actor_optimizer"):
+        for p_ref, p_fused in zip(reference.policy.parameters(), fused.policy.parameters()):
+            got_square = getattr(fused.policy, k).state[p_fused]["square_avg"]
+            want_state = getattr(reference.policy, k).state[p_ref]
+            if not want_state:  # a head this loss has no gradient for: never stepped
+                assert th.equal(got_square, th.ones_like(got_square))
+                continue
+            th.testing.assert_close(got_square, want_state["square_avg"], rtol=rtol, atol=1e-12)
+
+
+# ----- where it runs ------------------------------------------------------------------------------
+def test_the_fused_update_runs_wherever_it_can_and_only_there():
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, seed=0)
+    assert model._fused_update() is not None
+    model.policy.core.input_weight.requires_grad_(False)  # frozen after it was made (the lab's LF variant)
+    assert model._fused_update() is None
+    model.fused_update = True
+    with pytest.raises(ValueError, match="fused_update=True, but .*every parameter trained"):
+        model._fused_update()
+    model.policy.core.input_weight.requires_grad_(True)
+    assert model._fused_update() is not None
+    hook = model.policy.critic_optimizer.register_step_post_hook(lambda *args: None)  # it would not run
+    with pytest.raises(ValueError, match="critic_optimizer's own step: it has step hooks"):
+        model._fused_update()
+    hook.remove()
+    model.policy.critic_optimizer.step = model.policy.critic_optimizer.step  # replaced on the instance
+    with pytest.raises(ValueError, match="its step is replaced"):
+        model._fused_update()
+    del model.policy.critic_optimizer.step
+    assert model._fused_update() is not None
+    model.policy.actor_optimizer = th.optim.SGD(model.policy.parameters(), lr=1e-3)  # another optimiser
+    with pytest.raises(ValueError, match="RMSpropTF"):
+        model._fused_update()
+    with pytest.raises(ValueError, match="fused_update=True, but .*MTSRNN on the CPU kernels"):
+        ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, fused_update=True,
+                 policy_kwargs=dict(rnn_type="lstm"))  # fmt: skip
+    with pytest.raises(ValueError, match="fused_update must be None, True or False"):
+        ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, fused_update="yes")
+
+    class Hooked(ReMASTER):
+        def _on_gradient_step(self, data, targets, stats, replay=None):
+            pass
+
+    assert Hooked("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000)._fused_update() is None
+
+
+def test_a_seeded_run_with_the_fused_update_is_deterministic_and_moves_the_weights():
+    weights = []
+    for _ in range(2):
+        model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=100, buffer_size=2000, seed=3,
+                         policy_kwargs=dict(level_sizes=(20, 10)))  # fmt: skip
+        before = th.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone()
+        model.learn(total_timesteps=400)
+        assert model._n_updates > 100
+        weights.append(th.nn.utils.parameters_to_vector(model.policy.parameters()).detach())
+        assert not th.allclose(weights[-1], before)
+    assert th.equal(weights[0], weights[1])
