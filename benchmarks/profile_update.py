@@ -2,11 +2,12 @@
 Where an update's time goes, at the paper's settings, one torch thread.
 
 First the update's parts, each timed on its own through the public pieces an update is made of
-(median of ``--updates`` calls) of the unfused update: replay sampling, the neuronal noise, the no-grad replay passes,
-the targets, the heads and losses with the core's backward (and the core's backward alone), and
+(median of ``--updates`` calls) of the unfused update: replay sampling, the neuronal noise, the
+no-grad replay passes, the targets, the heads and losses with the core's backward (and the core's backward alone), and
 the two optimiser steps, beside a whole ``train()`` update; for the compiled CPU kernels and for
 ``cpu_kernels=False`` (PyTorch throughout) in the same run; and the fused update (one compiled call
-per update, ``common.fused_update``: the default on the CPU) as a whole.
+per update, ``common.fused_update``: the default on the CPU) as a whole, its compiled call alone
+(after sampling), the same with the noise given, and its generator alone drawing the update's noise.
 
 Then the torch profiler over updates of the PyTorch path: the operators by self CPU time and their
 calls per update (counting the calls an operator makes inside another, such as the ``mm`` inside
@@ -26,6 +27,7 @@ from throughput import filled_remaster, timed
 from torch.profiler import ProfilerActivity, profile
 
 from sb3_remaster.common.backends import WindowPass
+from sb3_remaster.common.fused_update import fill_standard_normal
 
 #: Operator kinds for the summary; anything not listed counts as "other".
 KINDS = {
@@ -103,9 +105,18 @@ def update_parts_ms(model, repeats: int) -> dict[str, float]:
     model.fused_update = False  # the parts above are the unfused update's
     result = {name: 1e3 * timed(fn, repeats) for name, fn in parts.items()}
     model.fused_update = None
-    if model.policy.fused_update() is not None:  # one compiled call (the default on the CPU kernels)
-        whole = parts["whole update (train, 1 step)"]
-        result["whole update, fused"] = 1e3 * timed(whole, repeats)
+    fused = model.policy.fused_update()
+    if fused is not None:  # one compiled call (the default on the CPU kernels), and inside it
+        n_noise = (seq_len + 1) * 3 * n_seq * sum(policy.core.level_sizes)
+        given = np.random.default_rng(0).standard_normal(n_noise).astype(policy.backend.theta.dtype)
+        draws = np.empty(n_noise, policy.backend.theta.dtype)
+        fused_parts = {
+            "whole update, fused": parts["whole update (train, 1 step)"],
+            "  fused: the compiled call (no sampling)": lambda: model._fused_gradient_step(fused, data),
+            "  fused: the same, noise given": lambda: model._fused_gradient_step(fused, data, noise=given),
+            "  fused: its generator alone": lambda: fill_standard_normal(draws, 1),
+        }
+        result.update({name: 1e3 * timed(fn, repeats) for name, fn in fused_parts.items()})
     with th.no_grad():  # leave the weights as they were
         for param, value in zip(params, snapshot):
             param.copy_(value)

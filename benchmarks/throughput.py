@@ -18,6 +18,7 @@ throughout, the path before the kernels and on CUDA):
 - acting time per env step (the policy step, the noise and the bookkeeping in ``_sample_action``);
 - collection without updates per env step, beside SAC's, and the VecEnv step alone: the rest (storing
   the transition, SB3's loop and callbacks) is what a leaner ``collect_rollouts`` could cut at most;
+- the same update with the LSTM core (fused, ``fused_update=False`` and ``cpu_kernels=False``);
 - how the update time grows with the sequence length (10, 25, 50) and the level sizes.
 """
 
@@ -238,6 +239,12 @@ def main() -> None:
     model.policy.fast_backward = False
     report("autograd_update_ms", update_ms(model, repeats), "ms  (fast_backward=False)")
     report("update_products_floor_ms", products_floor_ms(repeats), "ms  (the products of one update alone)")
+    lstm_model = filled_remaster(policy_kwargs=dict(rnn_type="lstm"))
+    report("update_lstm_ms", update_ms(lstm_model, repeats), "ms  (LSTM core)")
+    lstm_model.fused_update = False
+    report("update_lstm_unfused_ms", update_ms(lstm_model, repeats), "ms  (LSTM core, fused_update=False)")
+    lstm_model.policy.set_cpu_kernels(False)
+    report("update_lstm_pytorch_ms", update_ms(lstm_model, repeats), "ms  (LSTM core, cpu_kernels=False)")
 
     # Acting
     report("act_us", act_us(1, 20 * repeats, cpu_kernels=True), "us per env step (1 env)")

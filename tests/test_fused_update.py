@@ -98,6 +98,11 @@ CASES = {
     "port-replay": (dict(pass_b_from_stored_state=False,
                          replay_buffer_kwargs=dict(pad_episodes=False, unsampled_newest=0)),
                     dict(level_sizes=(20, 10))),  # fmt: skip
+    "lstm": (dict(), dict(rnn_type="lstm")),
+    "lstm-target-network-clips-port-replay": (
+        dict(target_tau=0.3, max_grad_norm=0.05, pass_b_from_stored_state=False,
+             replay_buffer_kwargs=dict(pad_episodes=False, unsampled_newest=0)),
+        dict(rnn_type="lstm", level_sizes=(20,))),  # fmt: skip
 }
 
 
@@ -118,7 +123,7 @@ def test_the_fused_update_equals_the_reference(case, dtype, rtol):
         noise = [None if n is None else n.to(dtype) for n in core.draw_noise(seq_len + 1, 3 * n_seq)]
         core.draw_noise = lambda *args, noise=noise: noise  # the reference's draw, in the model's dtype
         want = reference.gradient_step(data)
-        given = packed_noise(noise, core.level_sizes, (seq_len + 1, 3 * n_seq), fused.policy.backend.theta.dtype)
+        given = packed_noise(noise, core.level_sizes, (seq_len + 1, 3 * n_seq), fused.policy.fused_update().theta.dtype)
         got = fused._fused_gradient_step(fused.policy.fused_update(), data, noise=given)
         th.testing.assert_close(flat(fused.policy.parameters()), flat(reference.policy.parameters()),
                                 rtol=rtol, atol=rtol * 1e-2)  # fmt: skip
@@ -130,8 +135,12 @@ def test_the_fused_update_equals_the_reference(case, dtype, rtol):
                                     rtol=rtol, atol=rtol * 1e-2)  # fmt: skip
     for k in ("critic_optimizer", "actor_optimizer"):
         for p_ref, p_fused in zip(reference.policy.parameters(), fused.policy.parameters()):
-            got_square = getattr(fused.policy, k).state[p_fused]["square_avg"]
+            got_state = getattr(fused.policy, k).state[p_fused]
             want_state = getattr(reference.policy, k).state[p_ref]
+            if not p_ref.requires_grad:  # frozen (the LSTM's bias_ih): no state, never changed
+                assert not got_state and not want_state and th.equal(p_fused, p_ref)
+                continue
+            got_square = got_state["square_avg"]
             if not want_state:  # a head this loss has no gradient for: never stepped
                 assert th.equal(got_square, th.ones_like(got_square))
                 continue
@@ -142,12 +151,16 @@ def test_the_fused_update_equals_the_reference(case, dtype, rtol):
 def test_the_fused_update_runs_wherever_it_can_and_only_there():
     model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, seed=0)
     assert model._fused_update() is not None
-    model.policy.core.input_weight.requires_grad_(False)  # frozen after it was made (the lab's LF variant)
+    fused = model._fused_update()
+    model.policy.core.input_weight.requires_grad_(False)  # frozen after it was made: made again
+    assert model._fused_update() is not fused and model._fused_update().core_segments[0, 0] > 0
+    model.policy.core.input_weight.requires_grad_(True)
+    model.policy.action_head.bias.requires_grad_(False)
     assert model._fused_update() is None
     model.fused_update = True
-    with pytest.raises(ValueError, match="fused_update=True, but .*every parameter trained"):
+    with pytest.raises(ValueError, match="fused_update=True, but .*the heads trained"):
         model._fused_update()
-    model.policy.core.input_weight.requires_grad_(True)
+    model.policy.action_head.bias.requires_grad_(True)
     assert model._fused_update() is not None
     hook = model.policy.critic_optimizer.register_step_post_hook(lambda *args: None)  # it would not run
     with pytest.raises(ValueError, match="critic_optimizer's own step: it has step hooks"):
@@ -161,9 +174,15 @@ def test_the_fused_update_runs_wherever_it_can_and_only_there():
     model.policy.actor_optimizer = th.optim.SGD(model.policy.parameters(), lr=1e-3)  # another optimiser
     with pytest.raises(ValueError, match="RMSpropTF"):
         model._fused_update()
-    with pytest.raises(ValueError, match="fused_update=True, but .*MTSRNN on the CPU kernels"):
+    with pytest.raises(ValueError, match="fused_update=True, but .*CPU kernels .*'pytorch'"):
         ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, fused_update=True,
-                 policy_kwargs=dict(rnn_type="lstm"))  # fmt: skip
+                 policy_kwargs=dict(rnn_type="lstm", cpu_kernels=False))  # fmt: skip
+    lstm = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, policy_kwargs=dict(rnn_type="lstm"))
+    assert lstm._fused_update() is not None  # its bias_ih, frozen by design, is left out
+    lstm.policy.value_heads[0].weight.requires_grad_(False)
+    with pytest.raises(ValueError, match="the heads trained"):
+        lstm.fused_update = True
+        lstm._fused_update()
     with pytest.raises(ValueError, match="fused_update must be None, True or False"):
         ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, fused_update="yes")
 

@@ -555,7 +555,9 @@ STEP_CASES = {
     "mtsrnn-fast-target-net-clip": dict(target_tau=0.3, actor_target_clip=0.6),
     "mtsrnn-unfused-target-net-clip": dict(target_tau=0.3, actor_target_clip=0.6, fused_update=False),
     "mtsrnn-fast-grad-clip": dict(max_grad_norm=1.0),  # clips the critic gradient (norm ~2), not the actor
-    "lstm": dict(rnn_type="lstm"),  # on the CPU kernels, the hand-written backward
+    "lstm-fast": dict(rnn_type="lstm"),  # the fused update, the default on the CPU kernels
+    "lstm-unfused": dict(rnn_type="lstm", fused_update=False),  # the kernels' pass and backward
+    "lstm-fast-target-net-clip": dict(rnn_type="lstm", target_tau=0.3, actor_target_clip=0.6, max_grad_norm=0.01),
     "lstm-pytorch": dict(rnn_type="lstm", policy_kwargs=dict(cpu_kernels=False)),  # nn.LSTM and autograd
 }
 if "first_step_states" in SequenceReplayBufferSamples._fields:  # the original's pass B, where there is one
@@ -574,8 +576,8 @@ def step_setup(case, episode=700):
     )
     kwargs.pop("policy_kwargs", None)
     kwargs.pop("fused_update", None)
-    # The fused update runs wherever it can: the MTSRNN on the kernels with its backward by hand
-    fused = "mtsrnn-fast" in case
+    # The fused update runs wherever it can: either core on the kernels with its backward by hand
+    fused = "-fast" in case
     assert (getattr(model, "_fused_update", lambda: None)() is not None) == fused, case
     cfg = oracle_config(rnn_type, episode=episode, rho_max=4.0, **kwargs)
     P = plain_params(model)
@@ -622,7 +624,7 @@ def test_train_matches_oracle(case):
         assert not th.allclose(model.target_policy.action_head.weight, model.policy.action_head.weight)
     if "lstm" in case:
         assert th.equal(model.policy.core.lstm.bias_ih_l0, before["core.lstm.bias_ih_l0"])
-        assert model.policy.hand_backward == (case == "lstm")  # the kernels' backward, or autograd
+        assert model.policy.hand_backward == (case != "lstm-pytorch")  # the kernels' backward, or autograd
     logged = model.logger.name_to_value
     for key in ("critic_loss", "actor_loss", "rho_mean", "rho_clipped_fraction", "critic_grad_norm"):
         want = float(th.stack([s[key] for s in stats]).mean())
@@ -631,7 +633,9 @@ def test_train_matches_oracle(case):
         assert logged[f"train/value_loss_level_{level + 1}"] == pytest.approx(want, rel=1e-10)
 
 
-@pytest.mark.parametrize("case", ["mtsrnn-fast", "mtsrnn-unfused", "mtsrnn-autograd", "lstm", "lstm-pytorch"])
+@pytest.mark.parametrize(
+    "case", ["mtsrnn-fast", "mtsrnn-unfused", "mtsrnn-autograd", "lstm-fast", "lstm-unfused", "lstm-pytorch"]
+)
 def test_gradient_step_matches_oracle(case):
     """The per-update entry point on its own, at the optimisers' current rates (set here as
     ``train`` sets them), and every statistic it returns; with two different global seeds, for

@@ -1,19 +1,21 @@
 """
-A whole ReMASTER update of an MTSRNN policy as one compiled call (the CPU kernel backend's fast path).
+A whole ReMASTER update as one compiled call (the CPU kernel backends' fast path, MTSRNN and LSTM).
 
-One call of :func:`mtsrnn_update_kernel` per gradient step does what ``ReMASTER.gradient_step``
-does through the policy, the backend and the optimisers: it draws the neuronal noise, runs the
-three passes (targets A and B, training), the heads, the targets (``update.compute_targets``), both
-losses and their closed-form gradients with respect to the heads (``update.losses``), the heads'
-parameter gradients, backpropagation through time for both losses at once, the gradient norms
-(and their clipping) and both RMSProp steps (``optim.RMSpropTF``), on the flat vectors that the
-policy's Parameters and the optimisers' mean squares are views of (:class:`MTSRNNFusedUpdate`
+One call of :func:`mtsrnn_update_kernel` (or :func:`lstm_update_kernel`) per gradient step does
+what ``ReMASTER.gradient_step`` does through the policy, the backend and the optimisers: it draws
+the neuronal noise, runs the three passes (targets A and B, training; the LSTM, without noise,
+trains on pass A), the heads, the targets (``update.compute_targets``), both losses and their
+closed-form gradients with respect to the heads (``update.losses``), the heads' parameter
+gradients, backpropagation through time for both losses at once, the gradient norms (and their
+clipping) and both RMSProp steps (``optim.RMSpropTF``), on the flat vectors that the policy's
+Parameters and the optimisers' mean squares are views of (:class:`FusedUpdate`
 makes them), so that nothing is copied back. Python is entered once per update, after sampling.
 
 The maths is the unfused path's, term by term; the tests run the oracle against this path and
 compare it with the unfused one with the same noise given (``noise=``). The only difference is the
-neuronal noise's generator (:func:`fill_standard_normal`): a seeded run with the fused update is
-not the same run as one without it.
+neuronal noise's generator (:func:`fill_standard_normal`): a seeded MTSRNN run with the fused
+update is not the same run as one without it (the LSTM has no neuronal noise, but the float
+rounding of its fused steps differs too).
 
 Neuronal noise
 --------------
@@ -33,13 +35,15 @@ import numpy as np
 import torch as th
 from numba import njit
 
-from sb3_remaster.common.backends import MTSRNNKernelBackend
+from sb3_remaster.common.backends import LSTMKernelBackend, MTSRNNKernelBackend
 from sb3_remaster.common.kernels import (
     _JIT,
     _check_layout,
     _copy,
     _level,
     _tanh,
+    lstm_backward_kernel,
+    lstm_forward_kernel,
     mtsrnn_backward_kernel,
     mtsrnn_forward_kernel,
 )
@@ -279,148 +283,47 @@ def _scale(a, factor):
 
 
 @njit(**_JIT)
-def mtsrnn_update_kernel(
-    obs,
-    next_obs,
+def _losses_and_head_gradients(
+    out_t,
+    n_target_cols,
+    out_c,
+    steps_c,
+    cols_c,
+    col0_c,
+    heads,
+    target_heads,
+    dims,
     actions,
     rewards,
     dones,
     behaviour_log_probs,
     mask,
-    initial_states,
-    first_step_states,
     stored_next_start,
-    theta,
-    heads,
-    target_theta,
-    target_heads,
-    has_target,
-    dims,
-    leaks,
-    noise_scales,
-    target_noise_scales,
-    noise,
-    seed,
     config,
-    square_core,
-    square_heads,
     stats,
+    head_grads,
+    output_grads,
 ):
     """
-    One ReMASTER update of an MTSRNN policy (the module docstring); returns 0, or 1 when a loss is
-    not finite (then no weight and no mean square has changed).
+    The heads, the targets (``update.compute_targets``) and both losses (``update.losses``) in
+    float64, then their gradients: the heads' (``head_grads`` (2, H), zeros in) and dLoss_k / dc
+    (``output_grads`` (2, T n N), zeros in, level-major over (T, n)). Returns 1 when a loss is not
+    finite (the gradients then unset), else 0; the statistics go to ``stats`` either way.
 
-    :param obs, next_obs: (T, n, D) windows' observations and next observations.
-    :param actions: (T, n, A) executed (scaled) actions.
-    :param rewards, dones, behaviour_log_probs, mask: (T, n) each.
-    :param initial_states: (c_1, u_1, ..., c_L, u_L), each (n, n_l): the windows' initial states.
-    :param first_step_states: The same after each window's first step (the original's pass B);
-        used where ``stored_next_start`` (n,) bool is True (size 0: nowhere).
-    :param theta, heads: The trained network's packed core (P,) and heads (H,), updated in place.
-        ``heads`` holds per level the value head's weight (n_l,) and bias, then the action head's
-        weight (A, n_1) and bias (A,).
-    :param target_theta, target_heads: The network of the target passes (the same arrays when
-        ``has_target`` is False).
-    :param dims, leaks: The core's layout (``MTSRNNLayout.dims``) and 1 / tau per level.
-    :param noise_scales, target_noise_scales: (L,) float64, the neuronal noise std per level of the
-        trained and the target network.
-    :param noise: (3 (T + 1) n N,) given standard-normal noise, level-major over (T + 1, 3 n) (the
-        blocks A, B and training side by side, as ``ReMASTERPolicy.replay``), or size 0: drawn here
-        from ``seed``.
-    :param config: (L + 13,) float64: the discounts, then the ``_CFG_*`` entries.
-    :param square_core, square_heads: (2, P) and (2, H): RMSProp's mean squares of the critic's and
-        the actor's optimiser, in place.
-    :param stats: (7 + L + A,) float64 out: the ``_ST_*`` entries, the value losses, the saturations.
+    :param out_t: The target passes' level-major outputs over (T + 1, ``n_target_cols``): block A in
+        the columns ``0 : n``, block B in ``n : 2 n``.
+    :param out_c, steps_c, cols_c, col0_c: The training pass's outputs: the columns
+        ``col0_c : col0_c + n`` of level-major outputs over (``steps_c``, ``cols_c``).
+    :param heads, target_heads: The trained and the target network's heads (as the kernels').
+    :param dims: The levels' layout (``MTSRNNLayout.dims``; one row for the LSTM).
+    :param config, stats: The kernels' ``config`` and ``stats``.
     """
-    T, n, D = obs.shape
+    T, n = mask.shape
+    S = T + 1
     A = actions.shape[2]
     L = dims.shape[0]
-    N = _check_layout(theta, dims, D)
-    dtype = theta.dtype
+    dtype = heads.dtype
     stored = stored_next_start.shape[0] > 0
-    with_noise = False
-    for l in range(L):
-        if noise_scales[l] != 0.0 or target_noise_scales[l] != 0.0:
-            with_noise = True
-    # Without noise and a target network the training pass is pass A itself: two blocks
-    n_blocks = 3 if (with_noise or has_target) else 2
-    n_target_cols = 2 * n if has_target else n_blocks * n
-    S = T + 1
-    # ----- inputs of the blocks: A = the window then its last next observation; B = its first
-    # observation then the next ones (or, from the stored state, the next ones and an unused step)
-    x = np.empty((S, n_target_cols, D), dtype)
-    for t in range(S):
-        for b in range(n):
-            src_a = obs[t, b] if t < T else next_obs[T - 1, b]
-            if stored and stored_next_start[b]:
-                src_b = next_obs[t, b] if t < T else next_obs[T - 1, b]
-            else:
-                src_b = obs[0, b] if t == 0 else next_obs[t - 1, b]
-            for d in range(D):
-                x[t, b, d] = src_a[d]
-                x[t, n + b, d] = src_b[d]
-                if n_target_cols == 3 * n:
-                    x[t, 2 * n + b, d] = src_a[d]
-    c0 = np.empty(n_target_cols * N, dtype)
-    u0 = np.empty(n_target_cols * N, dtype)
-    for block in range(n_target_cols // n):
-        _pack_state(initial_states, 0, n, N, dims, c0, n_target_cols, block * n)
-        _pack_state(initial_states, 1, n, N, dims, u0, n_target_cols, block * n)
-    if stored:
-        for l in range(L):
-            nl = dims[l, 0]
-            cl = _level(c0, n_target_cols, dims, l)
-            ul = _level(u0, n_target_cols, dims, l)
-            for b in range(n):
-                if stored_next_start[b]:
-                    _copy(cl[(n + b) * nl : (n + b + 1) * nl], first_step_states[2 * l][b])
-                    _copy(ul[(n + b) * nl : (n + b + 1) * nl], first_step_states[2 * l + 1][b])
-    # ----- the noise
-    key, rare = _streams(seed)
-    noise_t = np.zeros(S * n_target_cols * N if with_noise else 0, dtype)
-    noise_c = np.zeros(T * n * N if (with_noise and has_target) else 0, dtype)
-    if with_noise and noise.shape[0] == 0:
-        drawn = _fill_level_noise(noise_t, S * n_target_cols, dims, target_noise_scales, key, 0, rare)
-        if has_target:
-            _fill_level_noise(noise_c, T * n, dims, noise_scales, key, drawn, rare)
-    elif with_noise:  # given over (T + 1, 3 n): the target columns, then the training block's steps
-        for l in range(L):
-            nl = dims[l, 0]
-            given = _level(noise, S * 3 * n, dims, l)
-            dst = _level(noise_t, S * n_target_cols, dims, l)
-            for t in range(S):
-                _copy(dst[t * n_target_cols * nl : (t + 1) * n_target_cols * nl],
-                      given[t * 3 * n * nl : (t * 3 * n + n_target_cols) * nl])  # fmt: skip
-            if has_target:
-                dst = _level(noise_c, T * n, dims, l)
-                for t in range(T):
-                    _copy(dst[t * n * nl : (t + 1) * n * nl], given[(t * 3 * n + 2 * n) * nl : (t + 1) * 3 * n * nl])
-    # ----- the passes; the training pass writes its store for the backward
-    store = np.empty(T * n * D + (T + 1) * n * N, dtype)
-    out_t = np.empty(S * n_target_cols * N, dtype)
-    final_u = np.empty(n_target_cols * N, dtype)
-    if has_target:
-        mtsrnn_forward_kernel(x, c0, u0, target_theta, dims, leaks, noise_t, target_noise_scales, out_t, final_u,
-                              store[:0], 0, 0, 0)  # fmt: skip
-        x_c = np.empty((T, n, D), dtype)
-        for t in range(T):
-            for b in range(n):
-                for d in range(D):
-                    x_c[t, b, d] = obs[t, b, d]
-        out_c = np.empty(T * n * N, dtype)
-        c0_c = np.empty(n * N, dtype)
-        u0_c = np.empty(n * N, dtype)
-        _pack_state(initial_states, 0, n, N, dims, c0_c, n, 0)
-        _pack_state(initial_states, 1, n, N, dims, u0_c, n, 0)
-        mtsrnn_forward_kernel(x_c, c0_c, u0_c, theta, dims, leaks, noise_c, noise_scales, out_c, u0_c, store, 0, n,
-                              T)  # fmt: skip
-        steps_c, cols_c, col0_c = T, n, 0
-    else:
-        col0_c = 2 * n if n_blocks == 3 else 0
-        mtsrnn_forward_kernel(x, c0, u0, theta, dims, leaks, noise_t, noise_scales, out_t, final_u, store, col0_c, n,
-                              T)  # fmt: skip
-        out_c = out_t
-        steps_c, cols_c = S, n_target_cols
     # ----- the heads and the targets (update.compute_targets), in float64
     gammas = config[:L]
     cfg = config[L:]
@@ -508,9 +411,6 @@ def mtsrnn_update_kernel(
     if not (math.isfinite(critic_loss) and math.isfinite(actor_loss)):
         return 1
     # ----- the heads' gradients and dLoss_k / dc (k = 0 critic, 1 actor), level-major over (T, n)
-    H = heads.shape[0]
-    head_grads = np.zeros((2, H), dtype)
-    output_grads = np.zeros((2, T * n * N), dtype)
     offset = 0
     for l in range(L):
         nl = dims[l, 0]
@@ -548,15 +448,37 @@ def mtsrnn_update_kernel(
                 for i in range(n1):
                     gw[i] += g * c[i]
                     dst[i] += g * w[i]
-    # ----- backpropagation through time for both losses at once
-    core_grads = np.empty((2, theta.shape[0]), dtype)
-    mtsrnn_backward_kernel(store, output_grads, theta, dims, leaks, core_grads, T, n)
-    # ----- norms, clipping and both RMSProp steps: the critic's over the core and the value heads,
-    # then the actor's over the core and the action head (a loss's optimiser steps only the
-    # parameters that loss has a gradient for)
+    return 0
+
+
+@njit(**_JIT)
+def _action_offset(dims):
+    """Where the action head starts in ``heads``: after each level's value head (n_l weights, a bias)."""
+    offset = 0
+    for l in range(dims.shape[0]):
+        offset += dims[l, 0] + 1
+    return offset
+
+
+@njit(**_JIT)
+def _clip_and_step(
+    theta, core_grads, segments, heads, head_grads, action_offset, cfg, square_core, square_heads, stats
+):
+    """
+    The gradient norms (and torch's clipping) and both RMSProp steps, in place: the critic's over
+    the core's trained parameters (``theta[start:stop]`` for each row of ``segments``) and the
+    value heads (``heads[:action_offset]``), then the actor's over the same and the action head (a
+    loss's optimiser steps only the parameters that loss has a gradient for). ``cfg``: the
+    ``_CFG_*`` entries of the kernels' ``config``.
+    """
+    H = heads.shape[0]
     norms = np.empty(2)
-    norms[0] = math.sqrt(_sum_squares(core_grads[0]) + _sum_squares(head_grads[0, :action_offset]))
-    norms[1] = math.sqrt(_sum_squares(core_grads[1]) + _sum_squares(head_grads[1, action_offset:]))
+    core_squares = np.zeros(2)
+    for k in range(2):
+        for j in range(segments.shape[0]):
+            core_squares[k] += _sum_squares(core_grads[k, segments[j, 0] : segments[j, 1]])
+    norms[0] = math.sqrt(core_squares[0] + _sum_squares(head_grads[0, :action_offset]))
+    norms[1] = math.sqrt(core_squares[1] + _sum_squares(head_grads[1, action_offset:]))
     stats[_ST_CRITIC_NORM] = norms[0]
     stats[_ST_ACTOR_NORM] = norms[1]
     max_norm = cfg[_CFG_MAX_NORM]
@@ -568,9 +490,295 @@ def mtsrnn_update_kernel(
         lr = cfg[_CFG_LR_CRITIC + k]
         alpha = cfg[_CFG_ALPHA_CRITIC + k]
         eps = cfg[_CFG_EPS_CRITIC + k]
-        _rmsprop(theta, core_grads[k], square_core[k], lr, alpha, eps)
+        for j in range(segments.shape[0]):
+            start, stop = segments[j, 0], segments[j, 1]
+            _rmsprop(theta[start:stop], core_grads[k, start:stop], square_core[k, start:stop], lr, alpha, eps)
         first, stop = (0, action_offset) if k == 0 else (action_offset, H)
         _rmsprop(heads[first:stop], head_grads[k, first:stop], square_heads[k, first:stop], lr, alpha, eps)
+
+
+@njit(**_JIT)
+def mtsrnn_update_kernel(
+    obs,
+    next_obs,
+    actions,
+    rewards,
+    dones,
+    behaviour_log_probs,
+    mask,
+    initial_states,
+    first_step_states,
+    stored_next_start,
+    theta,
+    heads,
+    target_theta,
+    target_heads,
+    has_target,
+    dims,
+    leaks,
+    noise_scales,
+    target_noise_scales,
+    noise,
+    seed,
+    config,
+    core_segments,
+    square_core,
+    square_heads,
+    stats,
+):
+    """
+    One ReMASTER update of an MTSRNN policy (the module docstring); returns 0, or 1 when a loss is
+    not finite (then no weight and no mean square has changed).
+
+    :param obs, next_obs: (T, n, D) windows' observations and next observations.
+    :param actions: (T, n, A) executed (scaled) actions.
+    :param rewards, dones, behaviour_log_probs, mask: (T, n) each.
+    :param initial_states: (c_1, u_1, ..., c_L, u_L), each (n, n_l): the windows' initial states.
+    :param first_step_states: The same after each window's first step (the original's pass B);
+        used where ``stored_next_start`` (n,) bool is True (size 0: nowhere).
+    :param theta, heads: The trained network's packed core (P,) and heads (H,), updated in place.
+        ``heads`` holds per level the value head's weight (n_l,) and bias, then the action head's
+        weight (A, n_1) and bias (A,).
+    :param target_theta, target_heads: The network of the target passes (the same arrays when
+        ``has_target`` is False).
+    :param dims, leaks: The core's layout (``MTSRNNLayout.dims``) and 1 / tau per level.
+    :param noise_scales, target_noise_scales: (L,) float64, the neuronal noise std per level of the
+        trained and the target network.
+    :param noise: (3 (T + 1) n N,) given standard-normal noise, level-major over (T + 1, 3 n) (the
+        blocks A, B and training side by side, as ``ReMASTERPolicy.replay``), or size 0: drawn here
+        from ``seed``.
+    :param config: (L + 13,) float64: the discounts, then the ``_CFG_*`` entries.
+    :param core_segments: (n, 2) int64: the ranges ``start:stop`` of ``theta`` that are trained
+        (the others, frozen, are neither stepped nor counted in the gradient norms).
+    :param square_core, square_heads: (2, P) and (2, H): RMSProp's mean squares of the critic's and
+        the actor's optimiser, in place.
+    :param stats: (7 + L + A,) float64 out: the ``_ST_*`` entries, the value losses, the saturations.
+    """
+    T, n, D = obs.shape
+    L = dims.shape[0]
+    N = _check_layout(theta, dims, D)
+    dtype = theta.dtype
+    stored = stored_next_start.shape[0] > 0
+    with_noise = False
+    for l in range(L):
+        if noise_scales[l] != 0.0 or target_noise_scales[l] != 0.0:
+            with_noise = True
+    # Without noise and a target network the training pass is pass A itself: two blocks
+    n_blocks = 3 if (with_noise or has_target) else 2
+    n_target_cols = 2 * n if has_target else n_blocks * n
+    S = T + 1
+    # ----- inputs of the blocks: A = the window then its last next observation; B = its first
+    # observation then the next ones (or, from the stored state, the next ones and an unused step)
+    x = np.empty((S, n_target_cols, D), dtype)
+    for t in range(S):
+        for b in range(n):
+            src_a = obs[t, b] if t < T else next_obs[T - 1, b]
+            if stored and stored_next_start[b]:
+                src_b = next_obs[t, b] if t < T else next_obs[T - 1, b]
+            else:
+                src_b = obs[0, b] if t == 0 else next_obs[t - 1, b]
+            for d in range(D):
+                x[t, b, d] = src_a[d]
+                x[t, n + b, d] = src_b[d]
+                if n_target_cols == 3 * n:
+                    x[t, 2 * n + b, d] = src_a[d]
+    c0 = np.empty(n_target_cols * N, dtype)
+    u0 = np.empty(n_target_cols * N, dtype)
+    for block in range(n_target_cols // n):
+        _pack_state(initial_states, 0, n, N, dims, c0, n_target_cols, block * n)
+        _pack_state(initial_states, 1, n, N, dims, u0, n_target_cols, block * n)
+    if stored:
+        for l in range(L):
+            nl = dims[l, 0]
+            cl = _level(c0, n_target_cols, dims, l)
+            ul = _level(u0, n_target_cols, dims, l)
+            for b in range(n):
+                if stored_next_start[b]:
+                    _copy(cl[(n + b) * nl : (n + b + 1) * nl], first_step_states[2 * l][b])
+                    _copy(ul[(n + b) * nl : (n + b + 1) * nl], first_step_states[2 * l + 1][b])
+    # ----- the noise
+    key, rare = _streams(seed)
+    noise_t = np.zeros(S * n_target_cols * N if with_noise else 0, dtype)
+    noise_c = np.zeros(T * n * N if (with_noise and has_target) else 0, dtype)
+    if with_noise and noise.shape[0] == 0:
+        drawn = _fill_level_noise(noise_t, S * n_target_cols, dims, target_noise_scales, key, 0, rare)
+        if has_target:
+            _fill_level_noise(noise_c, T * n, dims, noise_scales, key, drawn, rare)
+    elif with_noise:  # given over (T + 1, 3 n): the target columns, then the training block's steps
+        for l in range(L):
+            nl = dims[l, 0]
+            given = _level(noise, S * 3 * n, dims, l)
+            dst = _level(noise_t, S * n_target_cols, dims, l)
+            for t in range(S):
+                _copy(dst[t * n_target_cols * nl : (t + 1) * n_target_cols * nl],
+                      given[t * 3 * n * nl : (t * 3 * n + n_target_cols) * nl])  # fmt: skip
+            if has_target:
+                dst = _level(noise_c, T * n, dims, l)
+                for t in range(T):
+                    _copy(dst[t * n * nl : (t + 1) * n * nl], given[(t * 3 * n + 2 * n) * nl : (t + 1) * 3 * n * nl])
+    # ----- the passes; the training pass writes its store for the backward
+    store = np.empty(T * n * D + (T + 1) * n * N, dtype)
+    out_t = np.empty(S * n_target_cols * N, dtype)
+    final_u = np.empty(n_target_cols * N, dtype)
+    if has_target:
+        mtsrnn_forward_kernel(x, c0, u0, target_theta, dims, leaks, noise_t, target_noise_scales, out_t, final_u,
+                              store[:0], 0, 0, 0)  # fmt: skip
+        x_c = np.empty((T, n, D), dtype)
+        for t in range(T):
+            for b in range(n):
+                for d in range(D):
+                    x_c[t, b, d] = obs[t, b, d]
+        out_c = np.empty(T * n * N, dtype)
+        c0_c = np.empty(n * N, dtype)
+        u0_c = np.empty(n * N, dtype)
+        _pack_state(initial_states, 0, n, N, dims, c0_c, n, 0)
+        _pack_state(initial_states, 1, n, N, dims, u0_c, n, 0)
+        mtsrnn_forward_kernel(x_c, c0_c, u0_c, theta, dims, leaks, noise_c, noise_scales, out_c, u0_c, store, 0, n,
+                              T)  # fmt: skip
+        steps_c, cols_c, col0_c = T, n, 0
+    else:
+        col0_c = 2 * n if n_blocks == 3 else 0
+        mtsrnn_forward_kernel(x, c0, u0, theta, dims, leaks, noise_t, noise_scales, out_t, final_u, store, col0_c, n,
+                              T)  # fmt: skip
+        out_c = out_t
+        steps_c, cols_c = S, n_target_cols
+    # ----- the heads, the targets, the losses and their gradients by the heads and the outputs
+    head_grads = np.zeros((2, heads.shape[0]), dtype)
+    output_grads = np.zeros((2, T * n * N), dtype)
+    status = _losses_and_head_gradients(
+        out_t, n_target_cols, out_c, steps_c, cols_c, col0_c, heads, target_heads, dims, actions, rewards, dones,
+        behaviour_log_probs, mask, stored_next_start, config, stats, head_grads, output_grads,
+    )  # fmt: skip
+    if status != 0:
+        return status
+    # ----- backpropagation through time for both losses at once
+    core_grads = np.empty((2, theta.shape[0]), dtype)
+    mtsrnn_backward_kernel(store, output_grads, theta, dims, leaks, core_grads, T, n)
+    _clip_and_step(theta, core_grads, core_segments, heads, head_grads, _action_offset(dims), config[L:], square_core,
+                   square_heads, stats)  # fmt: skip
+    return 0
+
+
+@njit(**_JIT)
+def _lstm_weights(theta, D, H):
+    """Views of weight_ih (4H, D) and weight_hh (4H, H) of a packed LSTM, and the one bias (their sum)."""
+    G = 4 * H
+    w_ih = theta[: G * D].reshape(G, D)
+    w_hh = theta[G * D : G * (D + H)].reshape(G, H)
+    bias = theta[G * (D + H) : G * (D + H + 1)] + theta[G * (D + H + 1) : G * (D + H + 2)]
+    return w_ih, w_hh, bias
+
+
+@njit(**_JIT)
+def lstm_update_kernel(
+    obs,
+    next_obs,
+    actions,
+    rewards,
+    dones,
+    behaviour_log_probs,
+    mask,
+    initial_states,
+    first_step_states,
+    stored_next_start,
+    theta,
+    heads,
+    target_theta,
+    target_heads,
+    has_target,
+    config,
+    core_segments,
+    square_core,
+    square_heads,
+    stats,
+):
+    """
+    One ReMASTER update of an LSTM policy, as ``mtsrnn_update_kernel`` (its parameters but for the
+    MTSRNN's layout and noise): the LSTM has no neuronal noise, so without a target network the
+    training pass is pass A itself (two blocks).
+
+    :param initial_states, first_step_states: (h, c), each (n, H).
+    :param theta, target_theta: (P,) the LSTM's parameters packed in ``parameters()`` order:
+        weight_ih (4H, D), weight_hh (4H, H), bias_ih (4H,), bias_hh (4H,).
+    :param heads, target_heads: As the MTSRNN's, for one level.
+    """
+    T, n, D = obs.shape
+    H = initial_states[0].shape[1]
+    G = 4 * H
+    if theta.shape[0] != G * (D + H + 2) or target_theta.shape[0] != theta.shape[0]:
+        raise ValueError("theta must be the LSTM's weight_ih, weight_hh, bias_ih and bias_hh packed")
+    dtype = theta.dtype
+    stored = stored_next_start.shape[0] > 0
+    S = T + 1
+    cols = 2 * n
+    dims = np.zeros((1, 6), np.int64)  # the heads' view: one level of H units
+    dims[0, 0] = H
+    # ----- inputs and initial states of the blocks A and B (as the MTSRNN's)
+    x = np.empty((S, cols, D), dtype)
+    for t in range(S):
+        for b in range(n):
+            src_a = obs[t, b] if t < T else next_obs[T - 1, b]
+            if stored and stored_next_start[b]:
+                src_b = next_obs[t, b] if t < T else next_obs[T - 1, b]
+            else:
+                src_b = obs[0, b] if t == 0 else next_obs[t - 1, b]
+            for d in range(D):
+                x[t, b, d] = src_a[d]
+                x[t, n + b, d] = src_b[d]
+    h0 = np.empty((cols, H), dtype)
+    c0 = np.empty((cols, H), dtype)
+    for b in range(n):
+        from_stored = stored and stored_next_start[b]
+        for i in range(H):
+            h0[b, i] = initial_states[0][b, i]
+            c0[b, i] = initial_states[1][b, i]
+            h0[n + b, i] = first_step_states[0][b, i] if from_stored else initial_states[0][b, i]
+            c0[n + b, i] = first_step_states[1][b, i] if from_stored else initial_states[1][b, i]
+    # ----- the passes: the training pass's arrays (T, n) contiguous, for the backward
+    w_ih, w_hh, bias = _lstm_weights(target_theta, D, H)
+    out_h = np.empty((S, cols, H), dtype)
+    out_c = np.empty((S, cols, H), dtype)
+    gates = np.empty((4, S, cols, H), dtype)
+    lstm_forward_kernel(x, h0, c0, w_ih, w_hh, bias, out_h, out_c, gates)
+    x_c = np.ascontiguousarray(obs)
+    h0_c = np.ascontiguousarray(initial_states[0])
+    c0_c = np.ascontiguousarray(initial_states[1])
+    train_h = np.empty((T, n, H), dtype)
+    train_c = np.empty((T, n, H), dtype)
+    train_gates = np.empty((4, T, n, H), dtype)
+    if has_target:
+        w_ih, w_hh, bias = _lstm_weights(theta, D, H)
+        lstm_forward_kernel(x_c, h0_c, c0_c, w_ih, w_hh, bias, train_h, train_c, train_gates)
+    else:  # pass A's first T steps
+        for t in range(T):
+            _copy(train_h[t].reshape(n * H), out_h[t, :n].reshape(n * H))
+            _copy(train_c[t].reshape(n * H), out_c[t, :n].reshape(n * H))
+            for g in range(4):
+                _copy(train_gates[g, t].reshape(n * H), gates[g, t, :n].reshape(n * H))
+    # ----- the heads, the targets, the losses and their gradients by the heads and the outputs
+    head_grads = np.zeros((2, heads.shape[0]), dtype)
+    output_grads = np.zeros((2, T * n * H), dtype)
+    status = _losses_and_head_gradients(
+        out_h.reshape(S * cols * H), cols, train_h.reshape(T * n * H), T, n, 0, heads, target_heads, dims, actions,
+        rewards, dones, behaviour_log_probs, mask, stored_next_start, config, stats, head_grads, output_grads,
+    )  # fmt: skip
+    if status != 0:
+        return status
+    # ----- backpropagation through time for both losses at once; the two biases' gradients are one
+    w_hh = theta[G * D : G * (D + H)].reshape(G, H)
+    grad_ih = np.empty((2, G, D), dtype)
+    grad_hh = np.empty((2, G, H), dtype)
+    grad_bias = np.empty((2, G), dtype)
+    lstm_backward_kernel(x_c, h0_c, c0_c, train_h, train_c, train_gates, output_grads.reshape(2, T, n, H), w_hh,
+                         grad_ih, grad_hh, grad_bias)  # fmt: skip
+    core_grads = np.empty((2, theta.shape[0]), dtype)
+    for k in range(2):
+        _copy(core_grads[k, : G * D], grad_ih[k].reshape(G * D))
+        _copy(core_grads[k, G * D : G * (D + H)], grad_hh[k].reshape(G * H))
+        _copy(core_grads[k, G * (D + H) : G * (D + H + 1)], grad_bias[k])
+        _copy(core_grads[k, G * (D + H + 1) :], grad_bias[k])
+    _clip_and_step(theta, core_grads, core_segments, heads, head_grads, _action_offset(dims), config[1:], square_core,
+                   square_heads, stats)  # fmt: skip
     return 0
 
 
@@ -591,7 +799,7 @@ def fill_fused_config(
     actor_loss_scale: float,
     max_grad_norm: float,
 ) -> None:
-    """The kernel's ``config`` in place, but for the optimisers' entries (``MTSRNNFusedUpdate`` fills them)."""
+    """The kernel's ``config`` in place, but for the optimisers' entries (``FusedUpdate`` fills them)."""
     n_levels = len(gammas)
     config[:n_levels] = gammas
     cfg = config[n_levels:]
@@ -627,8 +835,8 @@ def fused_stats(stats: np.ndarray, n_levels: int, dtype: th.dtype) -> UpdateStat
 
 def fused_update_unavailable(policy: ReMASTERPolicy, trained: bool = True) -> str | None:
     """Why ``policy`` cannot run the fused update (None: it can); ``trained=False``: as a target network."""
-    if not isinstance(policy.backend, MTSRNNKernelBackend):
-        return f"it needs the MTSRNN on the CPU kernels (the policy's backend is {policy.backend.name!r})"
+    if not isinstance(policy.backend, (MTSRNNKernelBackend, LSTMKernelBackend)):
+        return f"it needs the CPU kernels (the policy's backend is {policy.backend.name!r})"
     if not policy.hand_backward:
         return "it needs fast_backward=True"
     params, in_order = policy._parameter_list()
@@ -636,8 +844,9 @@ def fused_update_unavailable(policy: ReMASTERPolicy, trained: bool = True) -> st
         return "it needs the parameters in the order core, value heads, action head"
     if not trained:
         return None
-    if not all(param.requires_grad for param in params):
-        return "it needs every parameter trained"
+    if not all(param.requires_grad for param in [*policy.value_heads.parameters(), *policy.action_head.parameters()]):
+        return "it needs the heads trained (a frozen core parameter is fine)"
+    trainable = [param for param in params if param.requires_grad]
     dtypes = {param.dtype for param in params}
     if len(dtypes) != 1 or dtypes.pop() not in (th.float32, th.float64):
         return "it needs all parameters in one dtype, float32 or float64"
@@ -645,10 +854,12 @@ def fused_update_unavailable(policy: ReMASTERPolicy, trained: bool = True) -> st
         optimizer = getattr(policy, name)
         if type(optimizer) is not RMSpropTF:
             return f"it needs RMSpropTF optimisers (the {name} is {type(optimizer).__name__})"
-        if len(optimizer.param_groups) != 1 or not all(
-            a is b for a, b in zip(optimizer.param_groups[0]["params"], params, strict=True)
+        # as the unfused step: the trained parameters get gradients, the optimiser steps those it holds
+        group = {id(param) for param in optimizer.param_groups[0]["params"]}
+        if len(optimizer.param_groups) != 1 or not (
+            {id(param) for param in trainable} <= group <= {id(param) for param in params}
         ):
-            return f"it needs the {name} over all parameters, in one group"
+            return f"it needs the {name} over the trained parameters (frozen ones may be in it), in one group"
         reason = _step_not_own(optimizer)
         if reason is not None:
             return f"it needs the {name}'s own step: {reason}"
@@ -673,14 +884,15 @@ def _step_not_own(optimizer: th.optim.Optimizer) -> str | None:
     return None
 
 
-class MTSRNNFusedUpdate:
+class FusedUpdate:
     """
-    The fused update's view of one MTSRNN policy on the CPU kernels: the core's flat vector (the
-    backend's), one flat vector of the heads that their Parameters become views of, and per
-    optimiser one flat mean square that the optimiser's state becomes a view of (adopting the
-    values it held), so that the kernel's steps are the Parameters' and the optimisers' own.
+    The fused update's view of one policy on the CPU kernels (MTSRNN or LSTM): one flat vector of
+    the core (the MTSRNN backend's own; for the LSTM one made here) and one of the heads, which
+    their Parameters are views of, and per optimiser one flat mean square that the optimiser's
+    state becomes a view of (adopting the values it held), so that the kernel's steps are the
+    Parameters' and the optimisers' own.
 
-    :param policy: An MTSRNN policy that ``fused_update_unavailable`` accepts.
+    :param policy: A policy that ``fused_update_unavailable`` accepts.
     :param trained: False for a target network: its flat vectors only, its optimisers left alone.
     """
 
@@ -689,43 +901,57 @@ class MTSRNNFusedUpdate:
         if reason is not None:
             raise ValueError(f"the fused update is not available: {reason}")
         self.policy = policy
-        assert isinstance(policy.backend, MTSRNNKernelBackend)  # fused_update_unavailable checked it
-        self.backend: MTSRNNKernelBackend = policy.backend
+        self.is_mtsrnn = isinstance(policy.backend, MTSRNNKernelBackend)
         self.head_params = [*policy.value_heads.parameters(), *policy.action_head.parameters()]
         self.core_params = list(policy.core.parameters())
-        first = self.head_params[0]
-        with th.no_grad():
-            self.heads_flat = th.empty(sum(p.numel() for p in self.head_params), dtype=first.dtype)
+        self.heads = _flat_views(self.head_params).numpy()
+        # per parameter: its (flat vector, offset) in the core's or the heads' layout
+        offsets: dict[th.nn.Parameter, tuple[str, int]] = {}
+        if self.is_mtsrnn:
+            backend = policy.backend
+            assert isinstance(backend, MTSRNNKernelBackend)  # the backend's theta: the core's Parameters' own
+            self.theta = backend.theta
+            self.dims, self.leaks = backend.layout.dims, backend.leaks
+            names = dict((param, name) for name, param in policy.core.named_parameters())
+            for param in self.core_params:
+                offsets[param] = ("core", backend.layout.slices[names[param]][0])
+        else:  # the LSTM's weight_ih, weight_hh, bias_ih, bias_hh, packed as lstm_update_kernel reads them
+            self.theta = _flat_views(self.core_params).numpy()
             offset = 0
-            for param in self.head_params:
-                view = self.heads_flat[offset : offset + param.numel()].view(param.shape)
-                view.copy_(param)
-                param.data = view
+            for param in self.core_params:
+                offsets[param] = ("core", offset)
                 offset += param.numel()
-        self.heads = self.heads_flat.numpy()
-        layout = self.backend.layout
-        self.square_core = th.empty((2, layout.n_params), dtype=first.dtype)
-        self.square_heads = th.empty((2, self.heads.shape[0]), dtype=first.dtype)
-        # per parameter: its slice of the flat core or heads vector
-        self.slices: dict[th.nn.Parameter, tuple[th.Tensor, int, int]] = {}
-        names = dict((param, name) for name, param in policy.core.named_parameters())
-        for param in self.core_params:
-            offset = layout.slices[names[param]][0]
-            self.slices[param] = (self.square_core, offset, param.numel())
         offset = 0
         for param in self.head_params:
-            self.slices[param] = (self.square_heads, offset, param.numel())
+            offsets[param] = ("heads", offset)
             offset += param.numel()
+        self.offsets = offsets
+        dtype = self.head_params[0].dtype
+        self.square_core = th.empty((2, self.theta.shape[0]), dtype=dtype)
+        self.square_heads = th.empty((2, self.heads.shape[0]), dtype=dtype)
         self._adopted: list[list[th.Tensor]] = [[], []]
         self.trained = trained
         self.all_params = [*self.core_params, *self.head_params]
         self.optimizers = (policy.critic_optimizer, policy.actor_optimizer)
+        # the trained parameters (the LSTM's bias_ih is frozen by design) and their ranges of theta
+        self.requires_grad = [param.requires_grad for param in self.all_params]
+        self.trained_params = [param for param in self.all_params if param.requires_grad]
+        ranges: list[list[int]] = []
+        for param in sorted(self.core_params, key=lambda param: offsets[param][1]):
+            start = offsets[param][1]
+            if not param.requires_grad:
+                continue
+            if ranges and ranges[-1][1] == start:  # adjacent: one range
+                ranges[-1][1] = start + param.numel()
+            else:
+                ranges.append([start, start + param.numel()])
+        self.core_segments = np.array(ranges, dtype=np.int64).reshape(-1, 2)
         if trained:
             self._adopt_optimizer_state()
 
     def still_valid(self) -> bool:
-        """Whether the policy is still as this object was made for: every parameter trained and the
-        same optimisers, with their own steps (the backend and the Parameters are checked by the
+        """Whether the policy is still as this object was made for: the same parameters trained and
+        the same optimisers, with their own steps (the backend and the Parameters are checked by the
         policy, which drops this object when they are replaced)."""
         if not self.trained:
             return True
@@ -733,19 +959,19 @@ class MTSRNNFusedUpdate:
         return (
             policy.critic_optimizer is self.optimizers[0]
             and policy.actor_optimizer is self.optimizers[1]
-            and all(param.requires_grad for param in self.all_params)
+            and [param.requires_grad for param in self.all_params] == self.requires_grad
             and all(_step_not_own(optimizer) is None for optimizer in self.optimizers)
         )
 
     def _adopt_optimizer_state(self) -> None:
         """Make each optimiser's mean squares views of the flat ones (taking over their values)."""
-        optimizers = (self.policy.critic_optimizer, self.policy.actor_optimizer)
-        for k, optimizer in enumerate(optimizers):
+        for k, optimizer in enumerate(self.optimizers):
             initial = optimizer.param_groups[0]["initial_square_avg"]
             adopted = []
-            for param in [*self.core_params, *self.head_params]:
-                flat, offset, size = self.slices[param]
-                view = flat[k, offset : offset + size].view(param.shape)
+            for param in self.trained_params:
+                part, offset = self.offsets[param]
+                flat = self.square_core if part == "core" else self.square_heads
+                view = flat[k, offset : offset + param.numel()].view(param.shape)
                 state = optimizer.state[param]
                 with th.no_grad():
                     if "square_avg" in state:
@@ -759,9 +985,8 @@ class MTSRNNFusedUpdate:
     def _optimizer_state_adopted(self) -> bool:
         if not self.trained:
             return True
-        optimizers = (self.policy.critic_optimizer, self.policy.actor_optimizer)
-        for k, optimizer in enumerate(optimizers):
-            for param, view in zip([*self.core_params, *self.head_params], self._adopted[k]):
+        for k, optimizer in enumerate(self.optimizers):
+            for param, view in zip(self.trained_params, self._adopted[k]):
                 if optimizer.state[param].get("square_avg") is not view:
                     return False
         return True
@@ -771,27 +996,28 @@ class MTSRNNFusedUpdate:
         data: SequenceReplayBufferSamples,
         config: np.ndarray,
         stats: np.ndarray,
-        target: MTSRNNFusedUpdate | None = None,
+        target: FusedUpdate | None = None,
         seed: int = 0,
         noise: np.ndarray | None = None,
     ) -> int:
         """
-        One update (``mtsrnn_update_kernel``): 0, or 1 when a loss was not finite (nothing changed).
+        One update (``mtsrnn_update_kernel`` or ``lstm_update_kernel``): 0, or 1 when a loss was
+        not finite (nothing changed).
 
         :param data: The windows.
         :param config: The kernel's ``config``, without the learning rates, alphas and epsilons
             (filled in here from the optimisers).
         :param stats: The kernel's ``stats``, out.
         :param target: The target network's fused update, if there is one.
-        :param seed: Seed of this update's neuronal noise.
-        :param noise: Given noise (the kernel's ``noise``) instead.
+        :param seed: Seed of this update's neuronal noise (MTSRNN).
+        :param noise: Given noise (the MTSRNN kernel's ``noise``) instead.
         """
         if not self._optimizer_state_adopted():  # a new optimiser state (load_state_dict)
             self._adopt_optimizer_state()
-        policy, backend = self.policy, self.backend
-        dtype = backend.theta.dtype
+        policy = self.policy
+        dtype = self.theta.dtype
         L = policy.core.n_levels
-        for k, optimizer in enumerate((policy.critic_optimizer, policy.actor_optimizer)):
+        for k, optimizer in enumerate(self.optimizers):
             group = optimizer.param_groups[0]
             config[L + _CFG_LR_CRITIC + k] = group["lr"]
             config[L + _CFG_ALPHA_CRITIC + k] = group["alpha"]
@@ -810,35 +1036,58 @@ class MTSRNNFusedUpdate:
         network = self if target is None else target
         obs = array(data.observations).reshape(*data.observations.shape[:2], -1)
         next_obs = array(data.next_observations).reshape(obs.shape)
-        return int(
-            mtsrnn_update_kernel(
-                obs,
-                next_obs,
-                array(data.actions),
-                array(data.rewards),
-                array(data.dones),
-                array(data.behaviour_log_probs),
-                array(data.mask),
-                states,
-                first_states,
-                stored_np,
-                backend.theta,
-                self.heads,
-                network.backend.theta,
-                network.heads,
-                target is not None,
-                backend.layout.dims,
-                backend.leaks,
-                _noise_scales(policy),
-                _noise_scales(network.policy),
-                backend.theta[:0] if noise is None else np.ascontiguousarray(noise, dtype=dtype),
-                seed,
-                config,
-                self.square_core.numpy(),
-                self.square_heads.numpy(),
-                stats,
-            )
+        windows = (
+            obs,
+            next_obs,
+            array(data.actions),
+            array(data.rewards),
+            array(data.dones),
+            array(data.behaviour_log_probs),
+            array(data.mask),
+            states,
+            first_states,
+            stored_np,
         )
+        squares = (self.square_core.numpy(), self.square_heads.numpy())
+        if not self.is_mtsrnn:
+            status = lstm_update_kernel(
+                *windows, self.theta, self.heads, network.theta, network.heads, target is not None, config,
+                self.core_segments, *squares, stats,
+            )  # fmt: skip
+            return int(status)
+        given = self.theta[:0] if noise is None else np.ascontiguousarray(noise, dtype=dtype)
+        status = mtsrnn_update_kernel(
+            *windows,
+            self.theta,
+            self.heads,
+            network.theta,
+            network.heads,
+            target is not None,
+            self.dims,
+            self.leaks,
+            _noise_scales(policy),
+            _noise_scales(network.policy),
+            given,
+            seed,
+            config,
+            self.core_segments,
+            *squares,
+            stats,
+        )
+        return int(status)
+
+
+def _flat_views(params: list[th.nn.Parameter]) -> th.Tensor:
+    """One flat tensor holding the values of ``params``, which become views of it."""
+    with th.no_grad():
+        flat = th.empty(sum(p.numel() for p in params), dtype=params[0].dtype)
+        offset = 0
+        for param in params:
+            view = flat[offset : offset + param.numel()].view(param.shape)
+            view.copy_(param)
+            param.data = view
+            offset += param.numel()
+    return flat
 
 
 def _noise_scales(policy: ReMASTERPolicy) -> np.ndarray:

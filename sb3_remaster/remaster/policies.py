@@ -11,7 +11,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from sb3_remaster.common.backends import CoreBackend, WindowPass, make_backend
-from sb3_remaster.common.fused_update import MTSRNNFusedUpdate, fused_update_unavailable
+from sb3_remaster.common.fused_update import FusedUpdate, fused_update_unavailable
 from sb3_remaster.common.optim import RMSpropTF
 from sb3_remaster.common.recurrent_cores import MTSRNN, LSTMCore, RecurrentCore, parameters_replaced_after_load
 from sb3_remaster.common.type_aliases import ReplayOutputs, RNNState
@@ -494,7 +494,7 @@ class ReMASTERPolicy(BasePolicy):
         by_module = [*self.core.parameters(), *self.value_heads.parameters(), *self.action_head.parameters()]
         return params, len(params) == len(by_module) and all(a is b for a, b in zip(params, by_module))
 
-    def fused_update(self, trained: bool = True) -> MTSRNNFusedUpdate | None:
+    def fused_update(self, trained: bool = True) -> FusedUpdate | None:
         """
         The whole update as one compiled call (``common.fused_update``), made once per set of
         Parameters, or None where this policy cannot run it (``fused_update_unavailable`` says why).
@@ -505,7 +505,7 @@ class ReMASTERPolicy(BasePolicy):
         if fused is not None and fused.trained == trained and fused.still_valid():
             return fused
         # Made again after a change (a frozen parameter, a new optimiser); None is not kept
-        fused = None if fused_update_unavailable(self, trained) is not None else MTSRNNFusedUpdate(self, trained)
+        fused = None if fused_update_unavailable(self, trained) is not None else FusedUpdate(self, trained)
         self._fused_update_cache = fused
         return fused
 

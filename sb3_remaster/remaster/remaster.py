@@ -24,7 +24,7 @@ except ImportError:  # tqdm and rich come with the `extra` extra, as in SB3 (its
 from sb3_remaster.common.backends import state_arrays
 from sb3_remaster.common.buffers import SequenceReplayBuffer
 from sb3_remaster.common.fused_update import (
-    MTSRNNFusedUpdate,
+    FusedUpdate,
     fill_fused_config,
     fused_config_size,
     fused_stats,
@@ -128,8 +128,8 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         the authors' exactly; ``replay_buffer_kwargs=dict(pad_episodes=False, unsampled_newest=0),
         pass_b_from_stored_state=False`` is the port's replay (capacity counts real transitions,
         every row sampled), which collapsed on 3 of 6 phase-1 seeds against the authors' 0 of 6.
-    :param fused_update: Run each update as one compiled call (``common.fused_update``): the MTSRNN
-        on the CPU kernels with ``fast_backward`` and the RMSpropTF optimisers, where
+    :param fused_update: Run each update as one compiled call (``common.fused_update``): either
+        core on the CPU kernels with ``fast_backward`` and the RMSpropTF optimisers, where
         ``_on_gradient_step`` is not overridden. ``None`` (default): wherever it can run; ``True``:
         an error says why where it cannot; ``False``: never. The same update, term by term, but its
         neuronal noise comes from its own generator: a seeded run differs from one with ``False``.
@@ -685,7 +685,7 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
                 return f"{reason} ({name})"
         return None
 
-    def _fused_update(self) -> MTSRNNFusedUpdate | None:
+    def _fused_update(self) -> FusedUpdate | None:
         """The policy's fused update where this update can run it (``fused_update``), else None."""
         if self.fused_update is False:
             return None
@@ -698,7 +698,7 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         return None
 
     def _fused_gradient_step(
-        self, fused: MTSRNNFusedUpdate, data: SequenceReplayBufferSamples, noise: np.ndarray | None = None
+        self, fused: FusedUpdate, data: SequenceReplayBufferSamples, noise: np.ndarray | None = None
     ) -> UpdateStats:
         """
         ``gradient_step`` as one compiled call (``common.fused_update.mtsrnn_update_kernel``).
