@@ -242,6 +242,30 @@ def _heads(oc, steps, cols, col0, n_out, heads, dims, A, values, means):
 
 
 @njit(**_JIT)
+def _block_inputs(obs, next_obs, stored_next_start, x):
+    """
+    The inputs (T + 1, 2 n or 3 n, D) of the blocks: A, the window then its last next observation;
+    B, its first observation then the next ones (or, where ``stored_next_start``, from the stored
+    state: the next ones and an unused step); then A again where ``x`` has a third block.
+    """
+    T, n, D = obs.shape
+    stored = stored_next_start.shape[0] > 0
+    third = x.shape[1] == 3 * n
+    for t in range(T + 1):
+        for b in range(n):
+            src_a = obs[t, b] if t < T else next_obs[T - 1, b]
+            if stored and stored_next_start[b]:
+                src_b = next_obs[t, b] if t < T else next_obs[T - 1, b]
+            else:
+                src_b = obs[0, b] if t == 0 else next_obs[t - 1, b]
+            for d in range(D):
+                x[t, b, d] = src_a[d]
+                x[t, n + b, d] = src_b[d]
+                if third:
+                    x[t, 2 * n + b, d] = src_a[d]
+
+
+@njit(**_JIT)
 def _pack_state(states, first, n, N, dims, out, rows, row0):
     """Level-major rows ``row0 : row0 + n`` (of ``rows``) of ``out`` from states[first], states[first + 2], ..."""
     for l in range(dims.shape[0]):
@@ -570,18 +594,7 @@ def mtsrnn_update_kernel(
     # ----- inputs of the blocks: A = the window then its last next observation; B = its first
     # observation then the next ones (or, from the stored state, the next ones and an unused step)
     x = np.empty((S, n_target_cols, D), dtype)
-    for t in range(S):
-        for b in range(n):
-            src_a = obs[t, b] if t < T else next_obs[T - 1, b]
-            if stored and stored_next_start[b]:
-                src_b = next_obs[t, b] if t < T else next_obs[T - 1, b]
-            else:
-                src_b = obs[0, b] if t == 0 else next_obs[t - 1, b]
-            for d in range(D):
-                x[t, b, d] = src_a[d]
-                x[t, n + b, d] = src_b[d]
-                if n_target_cols == 3 * n:
-                    x[t, 2 * n + b, d] = src_a[d]
+    _block_inputs(obs, next_obs, stored_next_start, x)
     c0 = np.empty(n_target_cols * N, dtype)
     u0 = np.empty(n_target_cols * N, dtype)
     for block in range(n_target_cols // n):
@@ -715,16 +728,7 @@ def lstm_update_kernel(
     dims[0, 0] = H
     # ----- inputs and initial states of the blocks A and B (as the MTSRNN's)
     x = np.empty((S, cols, D), dtype)
-    for t in range(S):
-        for b in range(n):
-            src_a = obs[t, b] if t < T else next_obs[T - 1, b]
-            if stored and stored_next_start[b]:
-                src_b = next_obs[t, b] if t < T else next_obs[T - 1, b]
-            else:
-                src_b = obs[0, b] if t == 0 else next_obs[t - 1, b]
-            for d in range(D):
-                x[t, b, d] = src_a[d]
-                x[t, n + b, d] = src_b[d]
+    _block_inputs(obs, next_obs, stored_next_start, x)
     h0 = np.empty((cols, H), dtype)
     c0 = np.empty((cols, H), dtype)
     for b in range(n):
