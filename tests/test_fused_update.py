@@ -150,7 +150,7 @@ def test_the_fused_update_equals_the_reference(case, dtype, rtol):
 # ----- where it runs ------------------------------------------------------------------------------
 def test_the_fused_update_runs_wherever_it_can_and_only_there():
     model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, seed=0)
-    assert model._fused_update() is not None
+    assert model._fused_update() is not None and model.fused_update_in_use
     fused = model._fused_update()
     model.policy.core.input_weight.requires_grad_(False)  # frozen after it was made: made again
     assert model._fused_update() is not fused and model._fused_update().core_segments[0, 0] > 0

@@ -47,6 +47,7 @@ def test_config_and_done_record_the_commit_libraries_cpu_and_backend(uninterrupt
         assert set(record["versions"]) == {"sb3_remaster", "torch", "numba", "numpy", "stable_baselines3", "gymnasium"}
         assert record["versions"]["torch"] and record["versions"]["stable_baselines3"]
         assert record["cpu"] and record["backend"] == "cpu-kernels"
+        assert record["fused_update"] is True  # the default on the CPU kernels: a seeded run's noise depends on it
     assert session["from_episode"] == 0
     assert provenance("pytorch")["backend"] == "pytorch"
 

@@ -78,12 +78,14 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def provenance(backend: str | None) -> dict[str, Any]:
+def provenance(backend: str | None, fused_update: bool | None = None) -> dict[str, Any]:
     """
     Everything ``config.json`` and ``done.json`` record about the code and machine of a run.
 
     :param backend: The name of the update's backend (``ReMASTERPolicy.backend.name``: ``"cpu-kernels"``
         or ``"pytorch"``).
+    :param fused_update: Whether the update runs as one compiled call (``ReMASTER.fused_update_in_use``;
+        its neuronal noise has its own generator, so it changes a seeded run); None: not known.
     """
     return {
         **git_state(),
@@ -91,4 +93,5 @@ def provenance(backend: str | None) -> dict[str, Any]:
         "python": platform.python_version(),
         "cpu": cpu_model(),
         "backend": backend,
+        "fused_update": fused_update,
     }

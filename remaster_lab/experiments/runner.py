@@ -413,7 +413,7 @@ class _Run:
             "started": time.time(),
             "from_episode": 0 if state is None else state.csv_rows,
             "from_timesteps": 0 if state is None else state.num_timesteps,
-            **provenance(model.policy.backend.name),
+            **provenance(model.policy.backend.name, model.fused_update_in_use),
         }
         self.run_dir.write_config({**stored, "sessions": [*stored.get("sessions", []), session]})
 
@@ -546,7 +546,7 @@ class _Run:
                 "final_success_last_1000": final,
                 "finished_at": time.time(),
                 "seconds_this_session": round(seconds, 1),
-                "provenance": provenance(model.policy.backend.name),
+                "provenance": provenance(model.policy.backend.name, model.fused_update_in_use),
             },
         )
         # Only after done.json: a kill in between must not leave a run without both

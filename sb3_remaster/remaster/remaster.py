@@ -685,6 +685,11 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
                 return f"{reason} ({name})"
         return None
 
+    @property
+    def fused_update_in_use(self) -> bool:
+        """Whether ``gradient_step`` runs as one compiled call now (see ``fused_update``)."""
+        return self._fused_update() is not None
+
     def _fused_update(self) -> FusedUpdate | None:
         """The policy's fused update where this update can run it (``fused_update``), else None."""
         if self.fused_update is False:
