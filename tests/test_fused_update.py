@@ -204,3 +204,37 @@ def test_a_seeded_run_with_the_fused_update_is_deterministic_and_moves_the_weigh
         weights.append(th.nn.utils.parameters_to_vector(model.policy.parameters()).detach())
         assert not th.allclose(weights[-1], before)
     assert th.equal(weights[0], weights[1])
+
+
+def test_the_fused_update_follows_parameters_given_new_storage_and_stays_out_of_inference_mode():
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=100, buffer_size=2000, seed=0,
+                     policy_kwargs=dict(level_sizes=(20,), rnn_type="lstm"))  # fmt: skip
+    with th.inference_mode():  # made there first: still normal tensors
+        assert model.fused_update_in_use and model._fused_update() is not None
+    model.learn(total_timesteps=200)
+    action_weight = model.policy.action_head.weight.detach().clone()
+    for param in (model.policy.action_head.weight, model.policy.core.lstm.weight_hh_l0):
+        param.data = param.data.clone()  # by hand: no longer in the flat vectors the kernel writes
+        model.train(gradient_steps=1, batch_size=4)
+        fused = model._fused_update()  # made again around it: the Parameter is a view of its vectors
+        flat = fused.heads if param is model.policy.action_head.weight else fused.theta
+        assert flat.ctypes.data <= param.data_ptr() < flat.ctypes.data + flat.nbytes
+    assert not th.equal(model.policy.action_head.weight, action_weight)  # and stepped
+    # each optimiser's mean squares in a buffer of its own (its state_dict saves only its own)
+    squares = [state["square_avg"] for state in model.policy.critic_optimizer.state.values()]
+    actor_squares = [state["square_avg"] for state in model.policy.actor_optimizer.state.values()]
+    assert {s.untyped_storage().data_ptr() for s in squares}.isdisjoint(
+        {s.untyped_storage().data_ptr() for s in actor_squares}
+    )
+
+
+def test_overridden_pieces_keep_the_update_in_parts():
+    from sb3_remaster.remaster.policies import ReMASTERPolicy
+
+    class OwnHeads(ReMASTERPolicy):
+        def heads(self, level_outputs):
+            return super().heads(level_outputs)
+
+    model = ReMASTER(OwnHeads, "SequentialTargets-v0", buffer_size=1000)
+    assert not model.fused_update_in_use and model._fused_update() is None
+    assert "the policy's heads is overridden" in model._fused_update_unavailable()

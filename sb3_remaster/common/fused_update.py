@@ -35,7 +35,7 @@ import numpy as np
 import torch as th
 from numba import njit
 
-from sb3_remaster.common.backends import LSTMKernelBackend, MTSRNNKernelBackend
+from sb3_remaster.common.backends import LSTMKernelBackend, MTSRNNKernelBackend, _match_blas_threads
 from sb3_remaster.common.kernels import (
     _JIT,
     _check_layout,
@@ -329,8 +329,8 @@ def _losses_and_head_gradients(
     output_grads,
 ):
     """
-    The heads, the targets (``update.compute_targets``) and both losses (``update.losses``) in
-    float64, then their gradients: the heads' (``head_grads`` (2, H), zeros in) and dLoss_k / dc
+    The heads (in the parameters' dtype), the targets (``update.compute_targets``) and both losses
+    (``update.losses``) in float64, then their gradients: the heads' (``head_grads`` (2, H), zeros in) and dLoss_k / dc
     (``output_grads`` (2, T n N), zeros in, level-major over (T, n)). Returns 1 when a loss is not
     finite (the gradients then unset), else 0; the statistics go to ``stats`` either way.
 
@@ -516,9 +516,9 @@ def _clip_and_step(
         eps = cfg[_CFG_EPS_CRITIC + k]
         for j in range(segments.shape[0]):
             start, stop = segments[j, 0], segments[j, 1]
-            _rmsprop(theta[start:stop], core_grads[k, start:stop], square_core[k, start:stop], lr, alpha, eps)
+            _rmsprop(theta[start:stop], core_grads[k, start:stop], square_core[k][start:stop], lr, alpha, eps)
         first, stop = (0, action_offset) if k == 0 else (action_offset, H)
-        _rmsprop(heads[first:stop], head_grads[k, first:stop], square_heads[k, first:stop], lr, alpha, eps)
+        _rmsprop(heads[first:stop], head_grads[k, first:stop], square_heads[k][first:stop], lr, alpha, eps)
 
 
 @njit(**_JIT)
@@ -574,8 +574,8 @@ def mtsrnn_update_kernel(
     :param config: (L + 13,) float64: the discounts, then the ``_CFG_*`` entries.
     :param core_segments: (n, 2) int64: the ranges ``start:stop`` of ``theta`` that are trained
         (the others, frozen, are neither stepped nor counted in the gradient norms).
-    :param square_core, square_heads: (2, P) and (2, H): RMSProp's mean squares of the critic's and
-        the actor's optimiser, in place.
+    :param square_core, square_heads: RMSProp's mean squares of the critic's and the actor's
+        optimiser (a pair of (P,) and a pair of (H,) arrays), in place.
     :param stats: (7 + L + A,) float64 out: the ``_ST_*`` entries, the value losses, the saturations.
     """
     T, n, D = obs.shape
@@ -931,12 +931,18 @@ class FusedUpdate:
             offset += param.numel()
         self.offsets = offsets
         dtype = self.head_params[0].dtype
-        self.square_core = th.empty((2, self.theta.shape[0]), dtype=dtype)
-        self.square_heads = th.empty((2, self.heads.shape[0]), dtype=dtype)
+        with th.inference_mode(False):  # normal tensors, even when made under inference mode
+            # per optimiser its own buffer (its state_dict saves only its own)
+            self.square_core = [th.empty(self.theta.shape[0], dtype=dtype) for _ in range(2)]
+            self.square_heads = [th.empty(self.heads.shape[0], dtype=dtype) for _ in range(2)]
         self._adopted: list[list[th.Tensor]] = [[], []]
         self.trained = trained
         self.all_params = [*self.core_params, *self.head_params]
         self.optimizers = (policy.critic_optimizer, policy.actor_optimizer)
+        self.backend = policy.backend
+        # where each parameter's values are: a Parameter given other storage (``.data = ...``) is
+        # no longer one of the flat vectors the kernel writes
+        self.pointers = [param.data_ptr() for param in self.all_params]
         # the trained parameters (the LSTM's bias_ih is frozen by design) and their ranges of theta
         self.requires_grad = [param.requires_grad for param in self.all_params]
         self.trained_params = [param for param in self.all_params if param.requires_grad]
@@ -954,12 +960,14 @@ class FusedUpdate:
             self._adopt_optimizer_state()
 
     def still_valid(self) -> bool:
-        """Whether the policy is still as this object was made for: the same parameters trained and
-        the same optimisers, with their own steps (the backend and the Parameters are checked by the
-        policy, which drops this object when they are replaced)."""
+        """Whether the policy is still as this object was made for: the same backend, every
+        Parameter's values still in the flat vectors, the same parameters trained and the same
+        optimisers, with their own steps."""
+        policy = self.policy
+        if policy.backend is not self.backend or [param.data_ptr() for param in self.all_params] != self.pointers:
+            return False
         if not self.trained:
             return True
-        policy = self.policy
         return (
             policy.critic_optimizer is self.optimizers[0]
             and policy.actor_optimizer is self.optimizers[1]
@@ -974,10 +982,10 @@ class FusedUpdate:
             adopted = []
             for param in self.trained_params:
                 part, offset = self.offsets[param]
-                flat = self.square_core if part == "core" else self.square_heads
-                view = flat[k, offset : offset + param.numel()].view(param.shape)
+                flat = (self.square_core if part == "core" else self.square_heads)[k]
+                view = flat[offset : offset + param.numel()].view(param.shape)
                 state = optimizer.state[param]
-                with th.no_grad():
+                with th.inference_mode(False), th.no_grad():
                     if "square_avg" in state:
                         view.copy_(state["square_avg"])
                     else:
@@ -1018,6 +1026,7 @@ class FusedUpdate:
         """
         if not self._optimizer_state_adopted():  # a new optimiser state (load_state_dict)
             self._adopt_optimizer_state()
+        _match_blas_threads()  # as the backends: BLAS inside the kernel at torch's thread count
         policy = self.policy
         dtype = self.theta.dtype
         L = policy.core.n_levels
@@ -1052,7 +1061,10 @@ class FusedUpdate:
             first_states,
             stored_np,
         )
-        squares = (self.square_core.numpy(), self.square_heads.numpy())
+        squares = (
+            (self.square_core[0].numpy(), self.square_core[1].numpy()),
+            (self.square_heads[0].numpy(), self.square_heads[1].numpy()),
+        )
         if not self.is_mtsrnn:
             status = lstm_update_kernel(
                 *windows, self.theta, self.heads, network.theta, network.heads, target is not None, config,
@@ -1083,7 +1095,7 @@ class FusedUpdate:
 
 def _flat_views(params: list[th.nn.Parameter]) -> th.Tensor:
     """One flat tensor holding the values of ``params``, which become views of it."""
-    with th.no_grad():
+    with th.inference_mode(False), th.no_grad():  # a normal tensor, even when made under inference mode
         flat = th.empty(sum(p.numel() for p in params), dtype=params[0].dtype)
         offset = 0
         for param in params:

@@ -676,37 +676,48 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         return stats
 
     def _fused_update_unavailable(self) -> str | None:
-        """Why the fused update cannot run here (None: it can)."""
-        if type(self)._on_gradient_step is not ReMASTER._on_gradient_step:
-            return "_on_gradient_step is overridden (the fused update has no replay passes to give it)"
+        """Why the fused update cannot run here (None: it can); no side effects."""
+        # The fused update computes in one call what these methods compute: an override would not run
+        for name in ("_on_gradient_step", "targets_from_replay"):
+            if getattr(type(self), name) is not getattr(ReMASTER, name):
+                return f"{name} is overridden"
+        for name in ("replay", "training_pass", "training_gradients", "gradients_from_heads", "heads"):
+            if getattr(type(self.policy), name) is not getattr(ReMASTERPolicy, name):
+                return f"the policy's {name} is overridden"
         for name, network, trained in (("policy", self.policy, True), ("target network", self.target_policy, False)):
             reason = None if network is None else fused_update_unavailable(network, trained)
             if reason is not None:
                 return f"{reason} ({name})"
+        if self.target_policy is not None and self.target_policy.action_head.weight.dtype != (
+            self.policy.action_head.weight.dtype
+        ):
+            return "it needs the target network in the policy's dtype"
         return None
 
     @property
     def fused_update_in_use(self) -> bool:
         """Whether ``gradient_step`` runs as one compiled call now (see ``fused_update``)."""
-        return self._fused_update() is not None
+        return self.fused_update is not False and self._fused_update_unavailable() is None
 
     def _fused_update(self) -> FusedUpdate | None:
         """The policy's fused update where this update can run it (``fused_update``), else None."""
         if self.fused_update is False:
             return None
-        fused = self.policy.fused_update()  # made once per set of Parameters
-        target_ok = self.target_policy is None or self.target_policy.fused_update(trained=False) is not None
-        if fused is not None and target_ok and type(self)._on_gradient_step is ReMASTER._on_gradient_step:
-            return fused
-        if self.fused_update:
+        fused = self.policy.__dict__.get("_fused_update_cache")
+        if fused is None or not fused.still_valid():  # checked (and made) again only after a change
+            fused = None if self._fused_update_unavailable() is not None else self.policy.fused_update()
+        if fused is not None and self.target_policy is not None:
+            fused = fused if self.target_policy.fused_update(trained=False) is not None else None
+        if fused is None and self.fused_update:
             raise ValueError(f"fused_update=True, but the fused update cannot run: {self._fused_update_unavailable()}")
-        return None
+        return fused
 
     def _fused_gradient_step(
         self, fused: FusedUpdate, data: SequenceReplayBufferSamples, noise: np.ndarray | None = None
     ) -> UpdateStats:
         """
-        ``gradient_step`` as one compiled call (``common.fused_update.mtsrnn_update_kernel``).
+        ``gradient_step`` as one compiled call (``common.fused_update``: ``mtsrnn_update_kernel`` or
+        ``lstm_update_kernel``).
 
         :param fused: The policy's fused update.
         :param data: The windows.
@@ -728,8 +739,9 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             self.max_grad_norm,
         )
         stats = np.empty(fused_stats_size(n_levels, self.action_space.shape[0]))  # type: ignore[index]
-        # This update's neuronal noise: a seed from torch's generator (saved with the run's state)
-        seed = int(th.randint(0, 2**62, (1,)).item())
+        # This update's neuronal noise: a seed from torch's generator (saved with the run's state);
+        # none drawn for a core without noise (the LSTM), whose unfused update draws nothing either
+        seed = 0 if self.policy.core.noise_free else int(th.randint(0, 2**62, (1,)).item())
         target = None if self.target_policy is None else self.target_policy.fused_update(trained=False)
         if self._pass_b_start(data) == {}:
             data = data._replace(first_step_states=None, stored_next_start=None)
