@@ -129,10 +129,14 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         pass_b_from_stored_state=False`` is the port's replay (capacity counts real transitions,
         every row sampled), which collapsed on 3 of 6 phase-1 seeds against the authors' 0 of 6.
     :param fused_update: Run each update as one compiled call (``common.fused_update``): either
-        core on the CPU kernels with ``fast_backward`` and the RMSpropTF optimisers, where
-        ``_on_gradient_step`` is not overridden. ``None`` (default): wherever it can run; ``True``:
-        an error says why where it cannot; ``False``: never. The same update, term by term, but its
-        neuronal noise comes from its own generator: a seeded run differs from one with ``False``.
+        core on the CPU kernels with ``fast_backward`` and the RMSpropTF optimisers (with their own
+        steps, no step hooks), where no piece it computes in one call is overridden
+        (``_on_gradient_step``, ``targets_from_replay``, the policy's ``replay``, ``training_pass``,
+        ``heads``, ``training_gradients``, ``gradients_from_heads``). ``None`` (default): wherever
+        it can run; ``True``: an error says why where it cannot; ``False``: never. The same update,
+        term by term, but its neuronal noise comes from its own generator: a seeded MTSRNN run
+        differs from one with ``False``. A model saved before this option existed loads with
+        ``None``, so it resumes on the fused update (on its noise stream).
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
         (the authors' code's ``--singlev``).
