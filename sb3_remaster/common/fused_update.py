@@ -41,6 +41,7 @@ from sb3_remaster.common.kernels import (
     _check_layout,
     _copy,
     _level,
+    _mm_nt,
     _tanh,
     lstm_backward_kernel,
     lstm_forward_kernel,
@@ -202,43 +203,38 @@ _N_STATS = 7
 
 
 @njit(**_JIT)
-def _head_value(c, w, b):
-    """c . w + b for one row c (n,) and a value head's weight w (n,) and bias b."""
-    total = b
-    for i in range(c.shape[0]):
-        total += c[i] * w[i]
-    return total
-
-
-@njit(**_JIT)
 def _heads(oc, steps, cols, col0, n_out, heads, dims, A, values, means):
     """
     Values (L, n_out, n) and means (n_out, n, A) of the columns ``col0 : col0 + n`` at steps
-    ``0 : n_out`` of a pass's level-major outputs ``oc`` (``steps`` steps of ``cols`` columns).
+    ``0 : n_out`` of a pass's level-major outputs ``oc`` (``steps`` steps of ``cols`` columns): one
+    product per head over every column of those steps (cheaper than a dot product per row), then
+    the columns picked.
     """
     L = dims.shape[0]
     n = values.shape[2]
+    rows = n_out * cols
+    scal = np.zeros(2, heads.dtype)
+    scal[0] = 1.0
+    head_out = np.empty((rows, 1), heads.dtype)
     offset = 0
     for l in range(L):
         nl = dims[l, 0]
-        out_l = _level(oc, steps * cols, dims, l)
-        w = heads[offset : offset + nl]
+        out_l = _level(oc, steps * cols, dims, l)[: rows * nl].reshape(rows, nl)
+        _mm_nt(out_l, heads[offset : offset + nl].reshape(1, nl), head_out, scal, False)
         bias = heads[offset + nl]
         for t in range(n_out):
             for b in range(n):
-                row = (t * cols + col0 + b) * nl
-                values[l, t, b] = _head_value(out_l[row : row + nl], w, bias)
+                values[l, t, b] = head_out[t * cols + col0 + b, 0] + bias
         offset += nl + 1
     if means.shape[0] > 0:
         n1 = dims[0, 0]
-        out_1 = _level(oc, steps * cols, dims, 0)
+        out_1 = _level(oc, steps * cols, dims, 0)[: rows * n1].reshape(rows, n1)
+        pre = np.empty((rows, A), heads.dtype)
+        _mm_nt(out_1, heads[offset : offset + A * n1].reshape(A, n1), pre, scal, False)
         for t in range(n_out):
             for b in range(n):
-                row = (t * cols + col0 + b) * n1
-                c = out_1[row : row + n1]
                 for a in range(A):
-                    w = heads[offset + a * n1 : offset + (a + 1) * n1]
-                    means[t, b, a] = _tanh(_head_value(c, w, heads[offset + A * n1 + a]))
+                    means[t, b, a] = _tanh(pre[t * cols + col0 + b, a] + heads[offset + A * n1 + a])
 
 
 @njit(**_JIT)
