@@ -308,8 +308,17 @@ def page(root: Path) -> str:
     lines += ["", f"Commits of the runs: {', '.join(f'`{c}`' for c in commits) or '-'}."]
     for arm, (folder, why) in COUNTED_RUNS.items():
         lines += ["", f"`{arm}`'s seeds marked `counted` are `{(root / folder).as_posix()}`: {why}."]
+    lines += [
+        "",
+        "How the runs were made: each arm's seeds by `python -m remaster_lab.experiments.replay_study run --arm ARM "
+        "--seeds 0-5`, run in a git worktree of the commit named above so that the code under a run cannot change "
+        "(commits from before the lab left the package, 5c61853 among them, name the module "
+        "`sb3_remaster.experiments.replay_study`), with `OMP_NUM_THREADS=1`, two arms at a time on two cores, and "
+        "`SB3_REMASTER_CHECKPOINT_ROOT` (or `--checkpoint-root`) outside the worktree. The same command resumes "
+        "an interrupted seed from its checkpoint, or starts it over (keeping its log as an abandoned attempt) where "
+        "the checkpoint is lost, and skips decided seeds and seeds another process runs.",
+    ]
     return "\n".join(lines + [""])
-    return "\n".join(lines)
 
 
 # ----- command line --------------------------------------------------------------------------------
