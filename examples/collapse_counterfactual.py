@@ -31,7 +31,11 @@ Example (ReMASTER seed 4 collapsed at episode 3,786, 349,554 env steps)::
     python examples/collapse_counterfactual.py --seed 4 --episodes 3950 --fork-at 349300 \\
         --skip 349530 349542 --child-episodes 150 --out results/collapse/remaster_seed4
 
-The diagnostics read tensors and never draw random numbers, so the rerun equals the original run.
+The diagnostics read tensors and never draw random numbers, so the rerun equals the original run
+where that run took the update in parts: a run before the fused update (b462d75) or with
+``fused_update=False``. Overriding ``_on_gradient_step`` keeps this script on the update in parts,
+whose neuronal noise is torch's, so a run made on the fused update (the default since then; its
+``config.json`` sessions say ``"fused_update": true``) is not rerun but forked into another run.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@ The fused update's tests against one-line breaks of its maths (a factor, a mask,
 leak, the generator's scale, ...): each mutation below must make them fail. Not part of the suite
 (it takes ~25 minutes); run it by hand after changing ``sb3_remaster/common/fused_update.py``:
 
-    python tests/mutate_fused_update.py [--keep DIR]
+    python tests/mutate_fused_update.py [--keep DIR] [--only NAME]
 
 It exports the committed tree (``git archive HEAD``) to a temporary directory, applies each
 mutation there in turn and runs ``pytest -x tests/test_fused_update.py tests/test_update_oracle.py
@@ -36,8 +36,13 @@ MUTATIONS = [
     ("actor mask", "pre_grad[t, b, a] = err * m * (-2.0", "pre_grad[t, b, a] = err * (-2.0"),
     (
         "action head transpose",
-        "w = heads[offset + a * n1 : offset + (a + 1) * n1]",
-        "w = heads[offset + a : offset + A * n1 : A]",
+        "_mm_nt(out_1, heads[offset : offset + A * n1].reshape(A, n1), pre, scal, False)",
+        "_mm_nt(out_1, np.ascontiguousarray(heads[offset : offset + A * n1].reshape(n1, A).T), pre, scal, False)",
+    ),
+    (
+        "action head transpose in the backward",
+        "w = heads[action_offset + a * n1 : action_offset + (a + 1) * n1]",
+        "w = heads[action_offset + a : action_offset + A * n1 : A]",
     ),
     (
         "leak",
@@ -102,7 +107,11 @@ MUTATIONS = [
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--keep", default=None, help="export into this (new) directory and keep it")
+    parser.add_argument("--only", default=None, help="run only the mutations whose name contains this")
     args = parser.parse_args()
+    mutations = [m for m in MUTATIONS if args.only is None or args.only in m[0]]
+    if not mutations:
+        raise SystemExit(f"--only {args.only!r}: no mutation's name contains it")
     repo = pathlib.Path(__file__).resolve().parents[1]
     root = pathlib.Path(args.keep or tempfile.mkdtemp(prefix="mutate_fused_"))
     root.mkdir(parents=True, exist_ok=True)
@@ -111,10 +120,11 @@ def main() -> int:
     module = root / "sb3_remaster/common/fused_update.py"
     original = module.read_text()
     env = {**os.environ, "PYTHONPATH": str(root)}
-    survived = []
-    for name, old, new in MUTATIONS:
+    for name, old, _ in MUTATIONS:  # all checked before any runs: a stale one stops the script at once
         if original.count(old) != 1:
             raise SystemExit(f"mutation {name!r}: its line occurs {original.count(old)} times, not once")
+    survived = []
+    for name, old, new in mutations:
         module.write_text(original.replace(old, new))
         start = time.time()
         command = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "tests/test_fused_update.py",
@@ -125,7 +135,7 @@ def main() -> int:
             survived.append(name)
         print(f"{'CAUGHT' if caught else 'SURVIVED':8s}  {name}  ({time.time() - start:.0f} s)", flush=True)
     module.write_text(original)
-    print(f"{len(MUTATIONS) - len(survived)}/{len(MUTATIONS)} caught" + (f"; survived: {survived}" if survived else ""))
+    print(f"{len(mutations) - len(survived)}/{len(mutations)} caught" + (f"; survived: {survived}" if survived else ""))
     return 1 if survived else 0
 
 

@@ -238,3 +238,42 @@ def test_overridden_pieces_keep_the_update_in_parts():
     model = ReMASTER(OwnHeads, "SequentialTargets-v0", buffer_size=1000)
     assert not model.fused_update_in_use and model._fused_update() is None
     assert "the policy's heads is overridden" in model._fused_update_unavailable()
+
+
+@pytest.mark.parametrize("value", [0, 1, "yes"])
+def test_fused_update_takes_only_none_or_a_bool(value):
+    with pytest.raises(ValueError, match="fused_update must be None, True or False"):
+        ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, fused_update=value)
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, fused_update=np.bool_(False))
+    assert model.fused_update is False and not model.fused_update_in_use
+
+
+def test_a_change_after_the_fused_update_was_made_is_followed():
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=100, buffer_size=2000, seed=0)
+    model.learn(total_timesteps=200)
+    assert model._fused_update() is not None
+    model.policy.fast_backward = False  # the update in parts from now on, and the records say so
+    assert not model.fused_update_in_use and model._fused_update() is None
+    model.fused_update = True
+    with pytest.raises(ValueError, match="fast_backward=True"):
+        model._fused_update()
+    model.fused_update, model.policy.fast_backward = None, True
+    assert model._fused_update() is not None
+    extra = th.nn.Parameter(th.zeros(1))
+    model.policy.actor_optimizer.add_param_group({"params": [extra]})  # a group the kernel would not step
+    assert not model.fused_update_in_use and model._fused_update() is None
+
+
+@pytest.mark.parametrize("noise_std", [0.0, 0.2])
+def test_a_seed_is_drawn_only_where_an_update_has_neuronal_noise(noise_std):
+    # Without noise the fused update takes from torch's generator what the unfused one takes
+    states = []
+    for fused in (None, False):
+        model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_starts=300, buffer_size=2000, seed=0,
+                         fused_update=fused, policy_kwargs=dict(noise_std=noise_std))  # fmt: skip
+        model.learn(total_timesteps=200)  # collection only
+        th.manual_seed(1)
+        model.train(gradient_steps=1, batch_size=4)
+        assert model.fused_update_in_use is (fused is None)
+        states.append(th.random.get_rng_state())
+    assert th.equal(states[0], states[1]) is (noise_std == 0.0)

@@ -232,7 +232,8 @@ class MTSRNNKernelBackend(CoreBackend):
     The MTSRNN on the compiled CPU kernels. The parameters live in one flat tensor that the
     core's Parameters are views of (``rebuild`` makes it), so the optimisers, ``load_state_dict``
     and Polyak updates change the kernels' packed vector in place and nothing is ever packed per
-    call. The neuronal noise is drawn by torch's generator in the order the PyTorch path draws it.
+    call. The neuronal noise is drawn by torch's generator in the order the PyTorch path draws it
+    (the fused update, ``common.fused_update``, draws its own).
     """
 
     name = "cpu-kernels"

@@ -4,7 +4,8 @@ A whole ReMASTER update as one compiled call (the CPU kernel backends' fast path
 One call of :func:`mtsrnn_update_kernel` (or :func:`lstm_update_kernel`) per gradient step does
 what ``ReMASTER.gradient_step`` does through the policy, the backend and the optimisers: it draws
 the neuronal noise, runs the three passes (targets A and B, training; the LSTM, without noise,
-trains on pass A), the heads, the targets (``update.compute_targets``), both losses and their
+trains on pass A unless a target network computes the targets), the heads, the targets
+(``update.compute_targets``), both losses and their
 closed-form gradients with respect to the heads (``update.losses``), the heads' parameter
 gradients, backpropagation through time for both losses at once, the gradient norms (and their
 clipping) and both RMSProp steps (``optim.RMSpropTF``), on the flat vectors that the policy's
@@ -22,8 +23,9 @@ Neuronal noise
 Standard normal by the ziggurat method (Marsaglia & Tsang 2000, 128 layers, in Doornik's 2005
 form with the layer index and the uniform taken from separate bits of one 64-bit draw), exact up to
 the 53-bit uniforms; the 64-bit draws come from SplitMix64 (Steele, Lea & Flood 2014) started at a
-seed that each update draws from torch's global generator. So a seeded run is deterministic, and a
-resumed one (which restores torch's generator) goes on exactly.
+seed that each update draws from torch's global generator (an update without neuronal noise, the
+LSTM's or one with ``noise_std=0``, draws none, as the unfused update draws nothing then). So a
+seeded run is deterministic, and a resumed one (which restores torch's generator) goes on exactly.
 """
 
 from __future__ import annotations
@@ -154,7 +156,12 @@ def _streams(seed):
 
 @njit(**_JIT)
 def fill_standard_normal(out, seed):
-    """Fill the 1-D array ``out`` with standard-normal draws from the stream of ``seed`` (int64)."""
+    """
+    Fill ``out`` with standard-normal draws from the stream of ``seed`` (the fused update's generator).
+
+    :param out: A 1-D float32 or float64 array, written in place.
+    :param seed: The stream's seed (an int64).
+    """
     key, rare = _streams(seed)
     _fill_normal(out, key, 0, rare)
 
@@ -784,7 +791,9 @@ def lstm_update_kernel(
 
 # ----- the Python side ----------------------------------------------------------------------------
 def fused_config_size() -> int:
-    """Entries of the kernel's ``config`` after the discounts."""
+    """
+    :return: The entries of the kernel's ``config`` after the L discounts.
+    """
     return _N_CFG
 
 
@@ -799,7 +808,19 @@ def fill_fused_config(
     actor_loss_scale: float,
     max_grad_norm: float,
 ) -> None:
-    """The kernel's ``config`` in place, but for the optimisers' entries (``FusedUpdate`` fills them)."""
+    """
+    The kernel's ``config`` in place, but for the optimisers' entries (``FusedUpdate`` fills them).
+
+    :param config: (L + ``fused_config_size()``,) float64.
+    :param gammas: The L per-level discounts.
+    :param behaviour_std: The Gaussian std of the behaviour and current policies in the importance ratio.
+    :param rho_max: Truncation of the importance ratio (``math.inf``: none).
+    :param single_value: The "single V" variant.
+    :param actor_target_clip: Clip of the actor's targets (``math.inf``: none).
+    :param critic_loss_scale: Factor of the critic loss.
+    :param actor_loss_scale: Factor of the actor loss.
+    :param max_grad_norm: Clip of each loss's global gradient norm (``math.inf``: none).
+    """
     n_levels = len(gammas)
     config[:n_levels] = gammas
     cfg = config[n_levels:]
@@ -813,12 +834,21 @@ def fill_fused_config(
 
 
 def fused_stats_size(n_levels: int, action_dim: int) -> int:
-    """Entries of the kernel's ``stats``."""
+    """
+    :param n_levels: L, the core's levels (1 for the LSTM).
+    :param action_dim: A, the action's size.
+    :return: The entries of the kernel's ``stats``.
+    """
     return _N_STATS + n_levels + action_dim
 
 
 def fused_stats(stats: np.ndarray, n_levels: int, dtype: th.dtype) -> UpdateStats:
-    """The kernel's ``stats`` as ``UpdateStats`` (tensors of ``dtype``, as the unfused path's)."""
+    """
+    :param stats: The kernel's ``stats`` (``fused_stats_size``,) float64.
+    :param n_levels: L, the core's levels.
+    :param dtype: The policy's dtype.
+    :return: ``stats`` as ``UpdateStats`` (tensors of ``dtype``, as the unfused path's).
+    """
     s = th.from_numpy(stats.copy()).to(dtype)
     return UpdateStats(
         critic_loss=s[_ST_CRITIC_LOSS],
@@ -834,14 +864,20 @@ def fused_stats(stats: np.ndarray, n_levels: int, dtype: th.dtype) -> UpdateStat
 
 
 def fused_update_unavailable(policy: ReMASTERPolicy, trained: bool = True) -> str | None:
-    """Why ``policy`` cannot run the fused update (None: it can); ``trained=False``: as a target network."""
+    """
+    Why ``policy`` cannot run the fused update (``ReMASTER(fused_update=...)``).
+
+    :param policy: The policy.
+    :param trained: False to ask for it as a target network (its heads and optimisers not stepped).
+    :return: The reason (a phrase), or None where it can run.
+    """
     if not isinstance(policy.backend, (MTSRNNKernelBackend, LSTMKernelBackend)):
         return f"it needs the CPU kernels (the policy's backend is {policy.backend.name!r})"
     if not policy.hand_backward:
         return "it needs fast_backward=True"
     params, in_order = policy._parameter_list()
     if not in_order:
-        return "it needs the parameters in the order core, value heads, action head"
+        return "it needs the parameters in the order core, value heads, action head (the policy's own order)"
     if not trained:
         return None
     if not all(param.requires_grad for param in [*policy.value_heads.parameters(), *policy.action_head.parameters()]):
@@ -899,7 +935,7 @@ class FusedUpdate:
     def __init__(self, policy: ReMASTERPolicy, trained: bool = True) -> None:
         reason = fused_update_unavailable(policy, trained)
         if reason is not None:
-            raise ValueError(f"the fused update is not available: {reason}")
+            raise ValueError(f"the fused update is not available: {reason} (or use fused_update=False)")
         self.policy = policy
         self.is_mtsrnn = isinstance(policy.backend, MTSRNNKernelBackend)
         self.head_params = [*policy.value_heads.parameters(), *policy.action_head.parameters()]
@@ -935,6 +971,7 @@ class FusedUpdate:
         self.trained = trained
         self.all_params = [*self.core_params, *self.head_params]
         self.optimizers = (policy.critic_optimizer, policy.actor_optimizer)
+        self.groups = [_group_ids(optimizer) for optimizer in self.optimizers]
         self.backend = policy.backend
         # where each parameter's values are: a Parameter given other storage (``.data = ...``) is
         # no longer one of the flat vectors the kernel writes
@@ -955,12 +992,28 @@ class FusedUpdate:
         if trained:
             self._adopt_optimizer_state()
 
+    def draws_noise(self, target: FusedUpdate | None = None) -> bool:
+        """
+        Whether an update draws neuronal noise (a level of the policy's or the target's with a
+        nonzero std): where it does not, no seed is taken from torch's generator, as the unfused
+        update draws nothing then.
+
+        :param target: The target network's fused update, if there is one.
+        """
+        return self.is_mtsrnn and any(
+            bool(_noise_scales(network.policy).any()) for network in (self, target) if network is not None
+        )
+
     def still_valid(self) -> bool:
         """Whether the policy is still as this object was made for: the same backend, every
         Parameter's values still in the flat vectors, the same parameters trained and the same
         optimisers, with their own steps."""
         policy = self.policy
-        if policy.backend is not self.backend or [param.data_ptr() for param in self.all_params] != self.pointers:
+        if (
+            policy.backend is not self.backend
+            or not policy.hand_backward
+            or [param.data_ptr() for param in self.all_params] != self.pointers
+        ):
             return False
         if not self.trained:
             return True
@@ -968,6 +1021,7 @@ class FusedUpdate:
             policy.critic_optimizer is self.optimizers[0]
             and policy.actor_optimizer is self.optimizers[1]
             and [param.requires_grad for param in self.all_params] == self.requires_grad
+            and [_group_ids(optimizer) for optimizer in self.optimizers] == self.groups
             and all(_step_not_own(optimizer) is None for optimizer in self.optimizers)
         )
 
@@ -1087,6 +1141,11 @@ class FusedUpdate:
             stats,
         )
         return int(status)
+
+
+def _group_ids(optimizer: th.optim.Optimizer) -> list[list[int]]:
+    """The parameters of each of the optimiser's groups (a group added or changed makes the fused update again)."""
+    return [[id(param) for param in group["params"]] for group in optimizer.param_groups]
 
 
 def _flat_views(params: list[th.nn.Parameter]) -> th.Tensor:

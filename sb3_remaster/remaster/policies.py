@@ -500,6 +500,7 @@ class ReMASTERPolicy(BasePolicy):
         Parameters, or None where this policy cannot run it (``fused_update_unavailable`` says why).
 
         :param trained: False for a target network (its optimisers are not stepped).
+        :return: The policy's ``FusedUpdate`` (made again after a change), or None.
         """
         fused = self.__dict__.get("_fused_update_cache")
         if fused is not None and fused.trained == trained and fused.still_valid():

@@ -129,14 +129,17 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         pass_b_from_stored_state=False`` is the port's replay (capacity counts real transitions,
         every row sampled), which collapsed on 3 of 6 phase-1 seeds against the authors' 0 of 6.
     :param fused_update: Run each update as one compiled call (``common.fused_update``): either
-        core on the CPU kernels with ``fast_backward`` and the RMSpropTF optimisers (with their own
-        steps, no step hooks), where no piece it computes in one call is overridden
-        (``_on_gradient_step``, ``targets_from_replay``, the policy's ``replay``, ``training_pass``,
-        ``heads``, ``training_gradients``, ``gradients_from_heads``). ``None`` (default): wherever
-        it can run; ``True``: an error says why where it cannot; ``False``: never. The same update,
-        term by term, but its neuronal noise comes from its own generator: a seeded MTSRNN run
-        differs from one with ``False``. A model saved before this option existed loads with
-        ``None``, so it resumes on the fused update (on its noise stream).
+        core on the CPU kernels with ``fast_backward``, its parameters in one dtype (float32 or
+        float64, the target network's too), its heads trained, and the RMSpropTF optimisers over
+        the trained parameters in one group each (with their own steps, no step hooks), where no
+        piece it computes in one call is overridden (``_on_gradient_step``, ``targets_from_replay``,
+        the policy's ``replay``, ``training_pass``, ``heads``, ``training_gradients``,
+        ``gradients_from_heads``); ``common.fused_update.fused_update_unavailable`` names what is
+        missing. ``None`` (default): wherever it can run; ``True``: an error says why where it
+        cannot; ``False``: never. The same update, term by term, but its neuronal noise comes from
+        its own generator: a seeded MTSRNN run with noise differs from one with ``False`` (and the
+        float rounding of any fused run differs a little). A model saved before this option existed
+        loads with ``None``, so it resumes on the fused update (on its noise stream).
     :param single_value: The paper's "single V" variant: only the lowest level's critic learns from
         TD errors; the others regress on their own output of another noise draw, as the original
         (the authors' code's ``--singlev``).
@@ -298,8 +301,10 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         if not (isinstance(self.target_tau, (int, float)) and 0.0 < self.target_tau <= 1.0):
             raise ValueError(f"target_tau must be in (0, 1] (1.0: no target network), got {self.target_tau}")
         self._check_noise_schedules()
-        if self.fused_update not in (None, True, False):
+        if not (self.fused_update is None or isinstance(self.fused_update, (bool, np.bool_))):  # not 0 or 1
             raise ValueError(f"fused_update must be None, True or False, got {self.fused_update!r}")
+        if self.fused_update is not None:
+            self.fused_update = bool(self.fused_update)
         if not self.behaviour_std_eps > 0.0:
             raise ValueError(f"behaviour_std_eps must be > 0, got {self.behaviour_std_eps}")
         if not (self.action_noise_scale + self.action_noise_floor) > 0.0:
@@ -711,7 +716,9 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         if fused is None or not fused.still_valid():  # checked (and made) again only after a change
             fused = None if self._fused_update_unavailable() is not None else self.policy.fused_update()
         if fused is not None and self.target_policy is not None:
-            fused = fused if self.target_policy.fused_update(trained=False) is not None else None
+            same_dtype = self.target_policy.action_head.weight.dtype == self.policy.action_head.weight.dtype
+            target = self.target_policy.fused_update(trained=False) if same_dtype else None
+            fused = fused if target is not None else None
         if fused is None and self.fused_update:
             raise ValueError(f"fused_update=True, but the fused update cannot run: {self._fused_update_unavailable()}")
         return fused
@@ -743,10 +750,10 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             self.max_grad_norm,
         )
         stats = np.empty(fused_stats_size(n_levels, self.action_space.shape[0]))  # type: ignore[index]
-        # This update's neuronal noise: a seed from torch's generator (saved with the run's state);
-        # none drawn for a core without noise (the LSTM), whose unfused update draws nothing either
-        seed = 0 if self.policy.core.noise_free else int(th.randint(0, 2**62, (1,)).item())
         target = None if self.target_policy is None else self.target_policy.fused_update(trained=False)
+        # This update's neuronal noise: a seed from torch's generator (saved with the run's state);
+        # none drawn where no pass has noise (the LSTM, noise_std=0), as the unfused update draws none
+        seed = int(th.randint(0, 2**62, (1,)).item()) if fused.draws_noise(target) else 0
         if self._pass_b_start(data) == {}:
             data = data._replace(first_step_states=None, stored_next_start=None)
         if fused(data, config, stats, target=target, seed=seed, noise=noise) != 0:
@@ -767,7 +774,9 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
     ) -> None:
         """
         Called after every gradient step, after both optimiser steps; does nothing. Override it in a
-        subclass to record or act on updates (``examples/collapse_counterfactual.py`` does).
+        subclass to record or act on updates (``examples/collapse_counterfactual.py`` does). An
+        override keeps the update in parts (the fused update has no replay passes to give it), whose
+        neuronal noise is torch's: a seeded run then differs from the same run without it.
 
         :param data: The update's batch of windows.
         :param targets: Its targets.
