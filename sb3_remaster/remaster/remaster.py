@@ -697,11 +697,15 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             reason = None if network is None else fused_update_unavailable(network, trained)
             if reason is not None:
                 return f"{reason} ({name})"
-        if self.target_policy is not None and self.target_policy.action_head.weight.dtype != (
-            self.policy.action_head.weight.dtype
-        ):
+        if self._target_dtype_differs():
             return "it needs the target network in the policy's dtype"
         return None
+
+    def _target_dtype_differs(self) -> bool:
+        """Whether a target network is there in another dtype than the policy's (the fused update needs one)."""
+        return self.target_policy is not None and (
+            self.target_policy.action_head.weight.dtype != self.policy.action_head.weight.dtype
+        )
 
     @property
     def fused_update_in_use(self) -> bool:
@@ -716,9 +720,8 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         if fused is None or not fused.still_valid():  # checked (and made) again only after a change
             fused = None if self._fused_update_unavailable() is not None else self.policy.fused_update()
         if fused is not None and self.target_policy is not None:
-            same_dtype = self.target_policy.action_head.weight.dtype == self.policy.action_head.weight.dtype
-            target = self.target_policy.fused_update(trained=False) if same_dtype else None
-            fused = fused if target is not None else None
+            usable = not self._target_dtype_differs() and self.target_policy.fused_update(trained=False) is not None
+            fused = fused if usable else None
         if fused is None and self.fused_update:
             raise ValueError(f"fused_update=True, but the fused update cannot run: {self._fused_update_unavailable()}")
         return fused
