@@ -277,3 +277,11 @@ def test_a_seed_is_drawn_only_where_an_update_has_neuronal_noise(noise_std):
         assert model.fused_update_in_use is (fused is None)
         states.append(th.random.get_rng_state())
     assert th.equal(states[0], states[1]) is (noise_std == 0.0)
+
+
+def test_a_target_network_in_another_dtype_keeps_the_update_in_parts():
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", buffer_size=1000, target_tau=0.005)
+    assert model._fused_update() is not None
+    model.target_policy.double()
+    assert not model.fused_update_in_use and model._fused_update() is None
+    assert model._fused_update_unavailable() == "it needs the target network in the policy's dtype"
