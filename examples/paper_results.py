@@ -26,7 +26,12 @@ What is computed (the choices are explained in the generated page):
   finished phase, from ``--consistency-episodes`` recorded evaluation episodes;
 - training diagnostics from the runs' TensorBoard logs: actor and critic losses and the importance
   ratios, per phase and over each run;
-- clamping the high (and low) level of one ReMASTER agent after phase 3 (the paper's Figure 5).
+- clamping the high (and low) level of one ReMASTER agent after phase 3 (the paper's Figure 5);
+- phase 1 on today's code (``--current-code``, default ``results/defaults_fused``): each seed at the
+  defaults made after the fused update, which changed seeded runs, against the page's phase-1 runs::
+
+    python -m remaster_lab.experiments sweep --variants remaster --seeds 0-5 --workers 1 \
+        --out results/defaults_fused --episodes 12000 --sequences RGB --decay-episodes 3000
 """
 
 from __future__ import annotations
@@ -49,11 +54,16 @@ from remaster_lab.reporting.metrics import (
     run_time_rows,
     training_scalars_of,
 )
-from remaster_lab.reporting.page import PaperResults, build_page, git_commit
+from remaster_lab.reporting.page import PaperResults, build_page, current_code_lines, git_commit
 from remaster_lab.reporting.runs import load_runs, not_paper_settings
 from remaster_lab.reporting.tables import write_csv
 
 REPO = Path(__file__).resolve().parents[1]
+#: The command of the phase-1 runs on today's code (``--current-code``'s default folder).
+CURRENT_CODE_COMMAND = (
+    "python -m remaster_lab.experiments sweep --variants remaster --seeds 0-5 --workers 1 "
+    "--out results/defaults_fused --episodes 12000 --sequences RGB --decay-episodes 3000"
+)
 
 
 def shown(path: Path) -> str:
@@ -85,6 +95,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--reliability-baseline", default=str(REPO / "results" / "protocol"),
                         help="the runs of the study's baseline arm (the paper's settings)")
+    parser.add_argument(
+        "--current-code", default=str(REPO / "results" / "defaults_fused"),
+        help="phase-1 runs at the defaults on today's code (the fused update), checked against --results' "
+             "(skipped if missing)",
+    )
     parser.add_argument("--skip-reliability", action="store_true",
                         help="no reliability section (e.g. for a page of another folder's runs)")
     parser.add_argument(
@@ -137,6 +152,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"no clamping: {error}", file=sys.stderr)
 
     text = build_page(page, git_commit(REPO))
+    current = Path(args.current_code)
+    if current.exists():
+        text += "\n".join(current_code_lines(load_runs(current), runs, shown(current), CURRENT_CODE_COMMAND))
     # The reliability study, with the diagnostics of the rerun of seed 4's collapse
     if not args.skip_reliability:
         study = Path(args.reliability)

@@ -3,6 +3,7 @@ text, tables, CSV files, the claims and the page's metrics."""
 
 import csv
 import dataclasses
+import json
 import math
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from remaster_lab.reporting.metrics import (
     learning_speed_rows,
     run_time_rows,
 )
-from remaster_lab.reporting.page import clamp_table_rows
+from remaster_lab.reporting.page import clamp_table_rows, current_code_lines
 from remaster_lab.reporting.runs import RunData, load_runs, not_paper_settings, phase_step_ranges
 from remaster_lab.reporting.statistics import final_success, final_success_by_phase, mean_sem, paired_test, rank_test
 from remaster_lab.reporting.tables import format_mean_sem, format_number, markdown_table, write_csv
@@ -234,3 +235,28 @@ def test_clamp_table_rows(tmp_path):
     assert clamp_table_rows({"high": folder}) == [["high", "not clamped", "4"] + ["0.25"] * 6]
     with open(folder / "clamp_summary.csv", newline="") as file:
         assert next(csv.DictReader(file))["condition"] == "not clamped"
+
+
+def test_the_check_of_phase_1_on_todays_code(tmp_path):
+    """Every seed with its commit, update path, final success and collapses; the seeds that reach the
+    target without a collapse counted over the finished ones; the test against the page's runs."""
+    runs = []
+    for seed, success, finished, fused in (
+        (0, np.ones(12000), True, True),
+        (1, np.r_[np.ones(4000), np.zeros(200), np.ones(7800)], True, True),  # collapsed at 4,000, recovered
+        (2, np.ones(500), False, False),  # still running, on the update in parts
+    ):
+        run_dir = tmp_path / f"seed_{seed}"
+        run_dir.mkdir()
+        sessions = [{"git_commit": "8f9a8765332ec4", "git_dirty": False, "fused_update": fused}]
+        (run_dir / "config.json").write_text(json.dumps({"sessions": sessions}))
+        runs.append(dataclasses.replace(make_run(success, finished=finished, seed=seed), run_dir=run_dir))
+    reference = [make_run(np.r_[np.zeros(11000), np.full(1000, value)], seed=s) for s, value in ((0, 1), (1, 0))]
+    text = "\n".join(current_code_lines(runs, reference, "results/check", "the command"))
+    assert "`results/check` (made and resumed by `the command`)" in text
+    assert "| 0 | 8f9a876 | True | 12,000 | 1.000 | none |" in text
+    assert "| 1 | 8f9a876 | True | 12,000 | 1.000 | at episode 4,075 |" in text
+    assert "| 2 | 8f9a876 | False | 500 | running | none |" in text
+    p = rank_test([1.0, 1.0], [1.0, 0.0])
+    assert "1 of 2 finished seeds reach 0.95 with no collapse (1 still running)" in text
+    assert f"(exact Mann-Whitney p = {p:.2g})" in text

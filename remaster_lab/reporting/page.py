@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import inspect
+import math
 import subprocess
 import time
 from collections.abc import Mapping, Sequence
@@ -17,12 +18,14 @@ from typing import Any
 import numpy as np
 
 from remaster_lab.analysis.consistency import table_markdown
+from remaster_lab.experiments.reliability import find_collapses
+from remaster_lab.experiments.replay_study import run_commits
 from remaster_lab.experiments.run_dir import LOG_INTERVAL_EPISODES, RunDir
 from remaster_lab.reporting.analyses import ClampReport
 from remaster_lab.reporting.claims import claims_rows
 from remaster_lab.reporting.metrics import DIAGNOSTIC_TAIL, EARLY_EPISODES, LEARNED_AT, REPORTED_VARIANTS
 from remaster_lab.reporting.runs import RunData, settings_changes
-from remaster_lab.reporting.statistics import SIGNIFICANCE, mean_sem
+from remaster_lab.reporting.statistics import SIGNIFICANCE, mean_sem, rank_test
 from remaster_lab.reporting.tables import format_mean_sem, format_number, label, markdown_table, relative
 from sb3_remaster import ReMASTER
 
@@ -367,3 +370,69 @@ def build_page(
         + _clamp_section(report)
     )
     return "\n".join(lines)
+
+
+def current_code_lines(
+    runs: Sequence[RunData], reference: Sequence[RunData], results: str, command: str, target: float = 0.95
+) -> list[str]:
+    """
+    The page's check of phase 1 on today's code: every seed of ``runs`` (ReMASTER at the defaults, made
+    after a change that gives seeded runs another noise stream, such as the fused update) with its
+    commits, whether its update was fused, its final success and collapses, and an exact Mann-Whitney
+    test of the finished seeds' final success against ``reference``'s (the page's phase-1 runs).
+
+    :param runs: The runs of the check (one variant, phase 1).
+    :param reference: The page's runs; their ReMASTER seeds that finished phase 1 are the reference.
+    :param results: The check's runs folder as the page names it.
+    :param command: The command that made (and resumes) the check's runs.
+    :param target: The final success a seed must reach without a collapse (the paper's 0.95).
+    """
+    lines = [
+        "\n## Phase 1 on today's code\n",
+        "The runs above ran on the update in parts. The fused update, the default since 2026-12-23, is "
+        "the same update (equal to float32 rounding with the noise given, `tests/test_fused_update.py`), "
+        "but draws the neuronal noise from its own generator, so a seeded run on it is another sample, "
+        f"not the same run. Phase 1 at today's defaults on it, from `{results}` (made and resumed by "
+        f"`{command}`):\n",
+    ]
+    rows, finals, passed = [], [], 0
+    for run in sorted(runs, key=lambda r: r.seed):
+        success = run.success.get(1, np.array([]))
+        collapses = find_collapses(success)
+        sessions = run.config().get("sessions", [])
+        fused = sorted({str(s.get("fused_update")) for s in sessions})
+        finished = run.complete(1)
+        final = run.final_success(1) if finished else math.nan
+        if finished:
+            finals.append(final)
+            passed += final >= target and not collapses
+        rows.append(
+            [
+                run.seed,
+                " ".join(c[:7] for c in run_commits(RunDir(run.run_dir))),
+                ", ".join(fused),
+                f"{len(success):,}",
+                f"{final:.3f}" if finished else "running",
+                ", ".join(f"at episode {c.end:,}" for c in collapses) or "none",
+            ]
+        )
+    lines.append(
+        markdown_table(
+            ["seed", "commit", "fused update", "episodes", "success last 1,000", "collapses"], rows
+        )
+    )
+    reference_finals = [r.final_success(1) for r in reference if r.variant == "remaster" and r.complete(1)]
+    summary = (
+        f"\n{passed} of {len(finals)} finished seed{'s' if len(finals) != 1 else ''} reach {target:g} with no "
+        f"collapse ({len(rows) - len(finals)} still running)"
+    )
+    if finals:
+        summary += f"; final success {_fmt(*mean_sem(finals))}"
+    p = rank_test(finals, reference_finals)
+    if p is not None:
+        summary += (
+            f", against {_fmt(*mean_sem(reference_finals))} for the phase-1 runs above "
+            f"(exact Mann-Whitney p = {p:.2g})"
+        )
+    lines.append(summary + ".\n")
+    return lines
