@@ -274,6 +274,11 @@ def test_max_grad_norm_clips_each_loss_gradient(max_grad_norm):
         (dict(sequence_length=0), "sequence_length"),
         (dict(batch_size=0), "batch_size"),
         (dict(buffer_size=10, sequence_length=25), "buffer_size"),
+        (dict(buffer_size=1e5), "buffer_size must be an integer"),
+        (dict(buffer_size="100"), "buffer_size must be an integer"),
+        (dict(learning_rate=-1.0), "learning_rate must be a number >= 0"),
+        (dict(actor_learning_rate=-1e-4), "actor_learning_rate must be a number >= 0"),
+        (dict(actor_learning_rate="1e-4"), "actor_learning_rate must be a number >= 0"),
         (dict(rho_max=0.5), "rho_max"),
         (dict(max_grad_norm=0.0), "max_grad_norm"),
         (dict(max_grad_norm=None), "max_grad_norm"),
@@ -287,6 +292,17 @@ def test_max_grad_norm_clips_each_loss_gradient(max_grad_norm):
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", **kwargs)
+
+
+def test_an_unknown_policy_name_lists_the_choices():
+    with pytest.raises(ValueError, match="policy must be one of 'MtsrnnPolicy'.*got 'MlpPolicy'.*rnn_type='lstm'"):
+        ReMASTER("MlpPolicy", "SequentialTargets-v0")
+
+
+def test_learning_rates_may_be_schedules():
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", learning_rate=lambda p: 3e-4 * p,
+                     actor_learning_rate=lambda p: 1e-4 * p)
+    assert model.lr_schedule(0.5) == pytest.approx(1.5e-4) and model.actor_lr_schedule(0.5) == pytest.approx(5e-5)
 
 
 def test_non_box_action_space_is_rejected():

@@ -281,13 +281,30 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         if _init_setup_model:
             self._setup_model()
 
+    def _get_policy_from_name(self, policy_name: str) -> type[BasePolicy]:
+        # SB3's own message names neither the choices nor where the LSTM core is chosen
+        if policy_name not in self.policy_aliases:
+            raise ValueError(
+                f"policy must be one of {', '.join(map(repr, self.policy_aliases))} or a ReMASTERPolicy subclass, "
+                f"got {policy_name!r} (the LSTM core is MtsrnnPolicy with policy_kwargs=dict(rnn_type='lstm'))"
+            )
+        return self.policy_aliases[policy_name]
+
     def _check_arguments(self) -> None:
         def positive_int(name: str, value: Any) -> None:
             if not (isinstance(value, (int, np.integer)) and value >= 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
+        positive_int("buffer_size", self.buffer_size)
         positive_int("batch_size", self.batch_size)
         positive_int("sequence_length", self.sequence_length)
+        for name in ("learning_rate", "actor_learning_rate"):
+            rate = getattr(self, name)
+            number = isinstance(rate, (int, float, np.number)) and not isinstance(rate, bool)
+            if not (callable(rate) or (number and rate >= 0)):
+                raise ValueError(
+                    f"{name} must be a number >= 0 or a schedule (a callable of the remaining progress), got {rate!r}"
+                )
         if not (isinstance(self.learning_starts, (int, np.integer)) and self.learning_starts >= 0):
             raise ValueError(f"learning_starts must be an integer >= 0, got {self.learning_starts!r}")
         if not self.rho_max >= 1.0:
