@@ -18,6 +18,8 @@ EXPECTED_KEYS = {
     "train/rho_clipped_fraction",
     "train/action_noise",
     "train/neuronal_noise",
+    "train/learning_rate",
+    "train/actor_learning_rate",
     "train/critic_grad_norm",
     "train/actor_grad_norm",
     "train/mean_saturation_dim_0",
@@ -45,6 +47,9 @@ def test_tensorboard_keys(tmp_path):
     events = EventAccumulator(run_dir)
     events.Reload()
     assert EXPECTED_KEYS <= set(events.Tags()["scalars"])
+    # each optimiser's own rate (the defaults: critic 3e-4, actor 1e-4)
+    for tag, rate in (("train/learning_rate", 3e-4), ("train/actor_learning_rate", 1e-4)):
+        assert {round(event.value, 10) for event in events.Scalars(tag)} == {rate}
     # n_updates goes to stdout/CSV only, as in SB3
     assert "train/n_updates" not in events.Tags()["scalars"]
     # a second learn() continues the same run with reset_num_timesteps=False

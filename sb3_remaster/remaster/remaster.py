@@ -528,7 +528,9 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._apply_noise_schedules()
         self._update_learning_rate(self.policy.critic_optimizer)
-        update_learning_rate(self.policy.actor_optimizer, self.actor_lr_schedule(self._current_progress_remaining))
+        actor_rate = self.actor_lr_schedule(self._current_progress_remaining)
+        update_learning_rate(self.policy.actor_optimizer, actor_rate)
+        self.logger.record("train/actor_learning_rate", actor_rate)  # SB3's train/learning_rate is the critic's
         stats = []
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
