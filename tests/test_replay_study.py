@@ -67,9 +67,13 @@ def test_a_tiny_arm_runs_and_its_page_shows_every_seed_with_its_commit_age_and_a
     assert [r.status for r in results] == ["finished", "finished"]
     run_dir = RunDir.of(tmp_path / "pad_episodes", "remaster", 0)
     (run_dir.root / "episodes.csv.abandoned-100").write_text("header\nrow\nrow\n")
+    # an exact resume: the cut rows logged again, with other wall times only
+    log = run_dir.episodes_path.read_text().splitlines(keepends=True)
+    resumed = log[:-3] + [row.rsplit(",", 1)[0] + ",1.5\n" for row in log[-3:]]
+    (run_dir.root / "episodes.csv.abandoned-200").write_text("".join(resumed))
     rows = replay_study.summarize(tmp_path)
     assert [(row["arm"], row["seed"]) for row in rows] == [("pad_episodes", 0), ("pad_episodes", 1)]
-    assert rows[0]["abandoned_attempts"] == "2" and rows[1]["abandoned_attempts"] == ""
+    assert rows[0]["abandoned_attempts"] == f"2 {len(log) - 1}=" and rows[1]["abandoned_attempts"] == ""
     assert rows[0]["commit"] and rows[0]["data_age_episodes"] != "" and float(rows[0]["stored_transitions_end"]) > 0
     text = replay_study.page(tmp_path)
     assert "| pad_episodes | 0 |" in text and "| pad_episodes | 1 |" in text

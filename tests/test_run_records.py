@@ -74,7 +74,27 @@ def test_a_restart_from_an_earlier_point_keeps_the_rows_it_cuts(tmp_path, uninte
     from remaster_lab.reporting.runs import load_runs
 
     table = _abandoned_lines(load_runs(tmp_path))[1]
-    assert f"| ReMASTER | 0 | {first.episodes + 2:,} logged, the last 2 cut |" in table
+    assert f"| ReMASTER | 0 | {first.episodes + 2:,} logged, the last 2 cut |" in table  # episodes not rerun as they were
+    assert run_dir.abandoned_attempts() == [(first.episodes + 2, 2, 0)]
+
+
+def test_an_exact_resume_is_told_from_a_restart_that_changed_the_cut_episodes(tmp_path, uninterrupted):
+    """A process killed after its checkpoint had logged two more episodes: the resume logs the same two
+    again (wall time aside), and the records say so."""
+    stop = int(uninterrupted.timesteps * 0.3)
+    first = run_experiment("remaster", 0, tmp_path, protocol=PROTOCOL, overrides=TINY, stop_at_timesteps=stop)
+    run_dir = RunDir(first.run_dir)
+    log = run_dir.episodes_path.read_text().splitlines(keepends=True)
+    after = (uninterrupted.run_dir / "episodes.csv").read_text().splitlines(keepends=True)[len(log) : len(log) + 2]
+    run_dir.episodes_path.write_text("".join(log + [row.rsplit(",", 1)[0] + ",1.0\n" for row in after]))
+    with pytest.warns(UserWarning, match="cuts 2 logged episodes"):
+        assert run_experiment("remaster", 0, tmp_path, protocol=PROTOCOL, overrides=TINY).status == "finished"
+    assert run_dir.abandoned_attempts() == [(len(log) + 1, 2, 2)]
+    from remaster_lab.reporting.page import _abandoned_lines
+    from remaster_lab.reporting.runs import load_runs
+
+    table = _abandoned_lines(load_runs(tmp_path))[1]
+    assert f"| {len(log) + 1:,} logged, the last 2 cut, all logged again identically (an exact resume) |" in table
 
 
 def test_a_checkpoint_root_outside_the_run_resumes_exactly_in_a_fresh_clone(tmp_path, monkeypatch, uninterrupted):

@@ -187,7 +187,10 @@ def summarize(root: Path, last: int = FINAL_EPISODES) -> list[dict[str, Any]]:
                     "first_collapse_episode": collapses[0].end if collapses else "",
                     "data_age_episodes": f"{np.nanmean(age):.0f}" if age.size else "",
                     "stored_transitions_end": f"{content[-1]:.0f}" if content.size else "",
-                    "abandoned_attempts": " ".join(str(logged) for logged, _ in run_dir.abandoned_attempts()),
+                    "abandoned_attempts": " ".join(
+                        f"{a.logged}{'=' if a.cut and a.rerun_identically == a.cut else ''}"
+                        for a in run_dir.abandoned_attempts()
+                    ),
                 }
             )
     return rows
@@ -274,8 +277,9 @@ def page(root: Path) -> str:
     lines += [
         "",
         "Every seed ('-': unfinished; a collapsed seed is stopped; `commit`: the commits its sessions ran on; "
-        "abandoned attempts: the episodes each restart from an earlier point cut, kept beside as "
-        "`episodes.csv.abandoned-<time>`):",
+        "abandoned attempts: the episodes logged by each attempt that a restart from an earlier point cut, "
+        "kept beside as `episodes.csv.abandoned-<time>`; `=`: the restart resumed from a checkpoint and logged "
+        "every cut episode again with the same values, wall time aside):",
         "",
         "| arm | seed | commit | episodes | final success | collapses | first collapse | age of data (episodes) "
         "| stored transitions at the end | abandoned attempts |",

@@ -34,7 +34,7 @@ import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -58,6 +58,15 @@ FINAL_MODEL = "model_final.zip"
 #: The environment variable with the default checkpoint root (``RunDir.checkpoint_root``).
 CHECKPOINT_ROOT_ENV = "SB3_REMASTER_CHECKPOINT_ROOT"
 ABANDONED_PREFIX = f"{CSV_FILE}.abandoned-"
+
+
+class AbandonedAttempt(NamedTuple):
+    """An abandoned attempt's log (``episodes.csv.abandoned-<time>``) against the run's ``episodes.csv``."""
+
+    logged: int  # episodes its log holds
+    cut: int  # the last of them that the restart cut: those after the rows it shares with episodes.csv
+    rerun_identically: int  # of the cut ones, how many episodes.csv logged again with the same values
+    # (all but the wall time), in order from the first: all of them where the restart resumed exactly
 #: File name of the model at the end of phase k (``RunDir.phase_model``).
 PHASE_MODEL_PATTERN = "model_phase{}.zip"
 #: Episodes between two TensorBoard dumps of a run; a dump holds the last update's ``train/`` statistics.
@@ -355,18 +364,22 @@ class RunDir:
                     found[int(match.group(1))] = entry
         return dict(sorted(found.items()))
 
-    def abandoned_attempts(self) -> list[tuple[int, int]]:
-        """Per abandoned attempt, oldest first: the episodes its log holds, and how many of the last
-        of them the restart cut (those after the rows it shares with today's ``episodes.csv``)."""
+    def abandoned_attempts(self) -> list[AbandonedAttempt]:
+        """Every abandoned attempt, oldest first, against today's ``episodes.csv``."""
         def complete_rows(path: Path) -> list[str]:
             return [line for line in path.read_text().splitlines(keepends=True)[1:] if line.endswith("\n")]
+
+        def values(row: str) -> list[str]:  # a row without its wall time (the last column), which no rerun repeats
+            return row.rstrip("\n").split(",")[:-1]
 
         kept = complete_rows(self.episodes_path) if self.episodes_path.exists() else []
         attempts = []
         for path in self.abandoned_logs():
             rows = complete_rows(path)
             shared = next((i for i, (a, b) in enumerate(zip(rows, kept)) if a != b), min(len(rows), len(kept)))
-            attempts.append((len(rows), len(rows) - shared))
+            cut = list(zip(rows[shared:], kept[shared:]))
+            rerun = next((i for i, (a, b) in enumerate(cut) if values(a) != values(b)), len(cut))
+            attempts.append(AbandonedAttempt(len(rows), len(rows) - shared, rerun))
         return attempts
 
     def abandoned_logs(self) -> list[Path]:

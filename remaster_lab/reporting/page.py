@@ -20,7 +20,7 @@ import numpy as np
 from remaster_lab.analysis.consistency import table_markdown
 from remaster_lab.experiments.reliability import find_collapses
 from remaster_lab.experiments.replay_study import run_commits
-from remaster_lab.experiments.run_dir import LOG_INTERVAL_EPISODES, RunDir
+from remaster_lab.experiments.run_dir import LOG_INTERVAL_EPISODES, AbandonedAttempt, RunDir
 from remaster_lab.reporting.analyses import ClampReport
 from remaster_lab.reporting.claims import claims_rows
 from remaster_lab.reporting.metrics import DIAGNOSTIC_TAIL, EARLY_EPISODES, LEARNED_AT, REPORTED_VARIANTS
@@ -202,13 +202,20 @@ def _success_section(report: PaperResults) -> list[str]:
     return lines + _abandoned_lines(report.runs)
 
 
+def _attempt_text(attempt: AbandonedAttempt) -> str:
+    text = f"{attempt.logged:,} logged, the last {attempt.cut:,} cut"
+    if attempt.cut and attempt.rerun_identically == attempt.cut:
+        return text + ", all logged again identically (an exact resume)"
+    return text + (f", the first {attempt.rerun_identically:,} logged again identically" if attempt.rerun_identically else "")
+
+
 def _abandoned_lines(runs: Sequence[RunData]) -> list[str]:
     """The attempts each run abandoned (a restart from an earlier point), whose logs are kept beside it."""
     found = []
     for run in runs:
         attempts = RunDir(run.run_dir).abandoned_attempts()
         if attempts:
-            found.append((run, [f"{logged:,} logged, the last {cut:,} cut" for logged, cut in attempts]))
+            found.append((run, [_attempt_text(attempt) for attempt in attempts]))
     if not found:
         return ["\nNo run has an abandoned attempt (a restart that cut logged episodes).\n"]
     lines = [
