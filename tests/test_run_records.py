@@ -74,7 +74,8 @@ def test_a_restart_from_an_earlier_point_keeps_the_rows_it_cuts(tmp_path, uninte
     from remaster_lab.reporting.runs import load_runs
 
     table = _abandoned_lines(load_runs(tmp_path))[1]
-    assert f"| ReMASTER | 0 | {first.episodes + 2:,} logged, the last 2 cut |" in table  # episodes not rerun as they were
+    # the two extra rows are not episodes the rerun logs again
+    assert f"| ReMASTER | 0 | {first.episodes + 2:,} logged, the last 2 cut |" in table
     assert run_dir.abandoned_attempts() == [(first.episodes + 2, 2, 0)]
 
 
@@ -94,7 +95,7 @@ def test_an_exact_resume_is_told_from_a_restart_that_changed_the_cut_episodes(tm
     from remaster_lab.reporting.runs import load_runs
 
     table = _abandoned_lines(load_runs(tmp_path))[1]
-    assert f"| {len(log) + 1:,} logged, the last 2 cut, all logged again identically (an exact resume) |" in table
+    assert f"| {len(log) + 1:,} logged, the last 2 cut, all logged again identically (a deterministic rerun) |" in table
 
 
 def test_a_checkpoint_root_outside_the_run_resumes_exactly_in_a_fresh_clone(tmp_path, monkeypatch, uninterrupted):

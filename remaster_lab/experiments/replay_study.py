@@ -278,8 +278,8 @@ def page(root: Path) -> str:
         "",
         "Every seed ('-': unfinished; a collapsed seed is stopped; `commit`: the commits its sessions ran on; "
         "abandoned attempts: the episodes logged by each attempt that a restart from an earlier point cut, "
-        "kept beside as `episodes.csv.abandoned-<time>`; `=`: the restart resumed from a checkpoint and logged "
-        "every cut episode again with the same values, wall time aside):",
+        "kept beside as `episodes.csv.abandoned-<time>`; `=`: the restart (from a checkpoint or from the "
+        "start) logged every cut episode again with the same values, wall time aside):",
         "",
         "| arm | seed | commit | episodes | final success | collapses | first collapse | age of data (episodes) "
         "| stored transitions at the end | abandoned attempts |",

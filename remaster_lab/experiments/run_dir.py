@@ -66,7 +66,7 @@ class AbandonedAttempt(NamedTuple):
     logged: int  # episodes its log holds
     cut: int  # the last of them that the restart cut: those after the rows it shares with episodes.csv
     rerun_identically: int  # of the cut ones, how many episodes.csv logged again with the same values
-    # (all but the wall time), in order from the first: all of them where the restart resumed exactly
+    # (all but the wall time), in order from the first: all of them where the rerun was deterministic
 #: File name of the model at the end of phase k (``RunDir.phase_model``).
 PHASE_MODEL_PATTERN = "model_phase{}.zip"
 #: Episodes between two TensorBoard dumps of a run; a dump holds the last update's ``train/`` statistics.

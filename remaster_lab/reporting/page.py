@@ -205,8 +205,10 @@ def _success_section(report: PaperResults) -> list[str]:
 def _attempt_text(attempt: AbandonedAttempt) -> str:
     text = f"{attempt.logged:,} logged, the last {attempt.cut:,} cut"
     if attempt.cut and attempt.rerun_identically == attempt.cut:
-        return text + ", all logged again identically (an exact resume)"
-    return text + (f", the first {attempt.rerun_identically:,} logged again identically" if attempt.rerun_identically else "")
+        return text + ", all logged again identically (a deterministic rerun)"
+    if attempt.rerun_identically:
+        return text + f", the first {attempt.rerun_identically:,} logged again identically"
+    return text
 
 
 def _abandoned_lines(runs: Sequence[RunData]) -> list[str]:
