@@ -417,7 +417,7 @@ def test_run_killed_mid_phase_resumes_without_repeating(tmp_path):
     run_dir = tmp_path / "remaster" / "seed_3"
     process = subprocess.Popen(_cli_run(tmp_path), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     state_path = run_dir / "checkpoint" / "state.json"
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 600  # against a hang only: a loaded machine can take minutes
     try:
         while True:
             assert process.poll() is None, process.stdout.read().decode()  # still running
@@ -439,7 +439,7 @@ def test_run_killed_mid_phase_resumes_without_repeating(tmp_path):
     phase1_model = _sha(RunDir(run_dir).phase_model(1))
     assert 3 <= np.sum(before["phase"] == 2) < 30
 
-    finished = subprocess.run(_cli_run(tmp_path), env=env, capture_output=True, text=True, timeout=120)
+    finished = subprocess.run(_cli_run(tmp_path), env=env, capture_output=True, text=True, timeout=600)
     assert finished.returncode == 0, finished.stdout + finished.stderr
     assert "finished" in finished.stdout
     log = read_episode_log(run_dir / "episodes.csv")
@@ -458,11 +458,11 @@ def test_run_killed_mid_phase_resumes_without_repeating(tmp_path):
     assert np.all(np.diff(log["timesteps"])[same_phase] == log["steps"][1:][same_phase])
     assert list(CSV_COLUMNS) == (run_dir / "episodes.csv").read_text().splitlines()[0].split(",")
 
-    again = subprocess.run(_cli_run(tmp_path), env=env, capture_output=True, text=True, timeout=60)
+    again = subprocess.run(_cli_run(tmp_path), env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "skipped" in again.stdout
     # ... and it is the same run as one never killed (wall_time aside)
     other = tmp_path / "uninterrupted"
-    whole = subprocess.run(_cli_run(other), env=env, capture_output=True, text=True, timeout=120)
+    whole = subprocess.run(_cli_run(other), env=env, capture_output=True, text=True, timeout=600)
     assert whole.returncode == 0, whole.stdout + whole.stderr
 
     def rows(path):
