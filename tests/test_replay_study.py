@@ -7,6 +7,7 @@ from gymnasium import spaces
 from remaster_lab.experiments import replay_study
 from remaster_lab.experiments.protocol import make_protocol
 from remaster_lab.experiments.run_dir import RunDir
+from remaster_lab.reporting.statistics import rank_test
 from sb3_remaster.common.buffers import SequenceReplayBuffer
 
 TINY = {
@@ -78,3 +79,20 @@ def test_a_tiny_arm_runs_and_its_page_shows_every_seed_with_its_commit_age_and_a
     text = replay_study.page(tmp_path)
     assert "| pad_episodes | 0 |" in text and "| pad_episodes | 1 |" in text
     assert (tmp_path / "summary.csv").exists()
+
+
+def test_the_arm_table_tests_collapses_and_the_seeds_at_the_target_against_the_baseline():
+    def row(arm, seed, final="", collapses=0):
+        return {"arm": arm, "seed": seed, "final_success": final, "collapses": collapses, "data_age_episodes": ""}
+
+    rows = [row("port_replay", s, "0.9000") for s in range(3)] + [row("port_replay", s, collapses=1) for s in (3, 4)]
+    rows += [row("port_replay", 5, "0.9600"), row("port_replay", 6)]  # seed 6 undecided: left out
+    rows += [row("original_replay", s, "0.9900") for s in range(6)]
+    base, original = replay_study.arm_rows(rows)
+    assert (base["arm"], base["collapsed"], base["n"], base["at_target"]) == ("port_replay", 2, 6, 1)
+    assert base["fisher_p"] is None and base["at_target_fisher_p"] is None
+    assert (original["collapsed"], original["n"], original["at_target"]) == (0, 6, 6)
+    assert original["fisher_p"] == pytest.approx(replay_study.fisher_exact(0, 6, 2, 4))
+    assert original["at_target_fisher_p"] == pytest.approx(replay_study.fisher_exact(6, 0, 1, 5))
+    assert original["at_target_fisher_p"] < 0.05 < original["fisher_p"]
+    assert original["mann_whitney_p"] == pytest.approx(rank_test([0.99] * 6, [0.9, 0.9, 0.9, 0.96]))

@@ -31,6 +31,7 @@ import numpy as np
 from remaster_lab.experiments.protocol import Protocol, parse_seeds
 from remaster_lab.experiments.reliability import (
     PHASE1,
+    TARGET_SUCCESS,
     Arm,
     find_collapses,
     fisher_exact,
@@ -210,8 +211,9 @@ def decided(row: Mapping[str, Any]) -> bool:
 
 
 def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Per arm with decided seeds: collapses (Fisher's exact test against the baseline), final success
-    of the finished seeds (exact Mann-Whitney against the baseline) and the mean age of data."""
+    """Per arm with decided seeds: collapses and the seeds at >= 0.95 (a seed that collapsed is stopped, so
+    these have none), each with Fisher's exact test against the baseline, final success of the finished
+    seeds (exact Mann-Whitney against the baseline) and the mean age of data."""
     by_arm: dict[str, list[Mapping[str, Any]]] = {}
     for row in rows:
         if decided(row):
@@ -224,6 +226,9 @@ def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     def finals(arm: str) -> list[float]:
         return [float(row["final_success"]) for row in by_arm.get(arm, []) if row["final_success"] != ""]
 
+    def at_target(arm: str) -> int:
+        return sum(value >= TARGET_SUCCESS for value in finals(arm))
+
     base_collapsed, base_n = counts(BASELINE)
     table = []
     for arm in ARMS:
@@ -232,9 +237,11 @@ def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         collapsed, n = counts(arm)
         values = finals(arm)
         ages = [float(row["data_age_episodes"]) for row in by_arm[arm] if row["data_age_episodes"] != ""]
-        fisher = rank = None
+        fisher = target_fisher = rank = None
+        reached, base_reached = at_target(arm), at_target(BASELINE)
         if arm != BASELINE and base_n:
             fisher = fisher_exact(collapsed, n - collapsed, base_collapsed, base_n - base_collapsed)
+            target_fisher = fisher_exact(reached, n - reached, base_reached, base_n - base_reached)
             rank = rank_test(values, finals(BASELINE))
         table.append(
             {
@@ -243,7 +250,8 @@ def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "n": n,
                 "fisher_p": fisher,
                 "finals": values,
-                "at_target": sum(value >= 0.95 for value in values),
+                "at_target": reached,
+                "at_target_fisher_p": target_fisher,
                 "mann_whitney_p": rank,
                 "data_age": float(np.mean(ages)) if ages else None,
             }
@@ -290,12 +298,13 @@ def page(root: Path) -> str:
         lines.append("| " + " | ".join(str(cell) for cell in cells) + " |")
     lines += [
         "",
-        f"Decided seeds per arm, against `{BASELINE}` (two-sided Fisher's exact test on the collapse counts, exact "
-        "Mann-Whitney U on the final success of the finished seeds):",
+        f"Decided seeds per arm, against `{BASELINE}` (two-sided Fisher's exact test on the collapse counts and on "
+        f"the seeds that end phase 1 at >= {TARGET_SUCCESS:g} without a collapse, what defaults that work must do; "
+        "exact Mann-Whitney U on the final success of the finished seeds):",
         "",
-        "| arm | collapsed / seeds | Fisher p | final success per seed | seeds >= 0.95 | Mann-Whitney p "
-        "| age of data |",
-        "|---|---|---|---|---|---|---|",
+        f"| arm | collapsed / seeds | Fisher p | final success per seed | seeds >= {TARGET_SUCCESS:g} | Fisher p "
+        "| Mann-Whitney p | age of data |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for entry in arm_rows(rows):
         finals = ", ".join(f"{value:.3f}" for value in entry["finals"]) or "-"
@@ -306,7 +315,8 @@ def page(root: Path) -> str:
         age = "-" if entry["data_age"] is None else f"{entry['data_age']:.0f}"
         lines.append(
             f"| `{entry['arm']}` | {entry['collapsed']} / {entry['n']} | {p(entry['fisher_p'])} | {finals} | "
-            f"{entry['at_target']} / {len(entry['finals'])} | {p(entry['mann_whitney_p'])} | {age} |"
+            f"{entry['at_target']} / {entry['n']} | {p(entry['at_target_fisher_p'])} | "
+            f"{p(entry['mann_whitney_p'])} | {age} |"
         )
     commits = sorted({commit for row in rows for commit in row["commit"].split()} - {"counted"})
     lines += ["", f"Commits of the runs: {', '.join(f'`{c}`' for c in commits) or '-'}."]
