@@ -62,7 +62,7 @@ REPO = Path(__file__).resolve().parents[1]
 #: The command of the phase-1 runs on today's code (``--current-code``'s default folder).
 CURRENT_CODE_COMMAND = (
     "python -m remaster_lab.experiments sweep --variants remaster --seeds 0-5 --workers 1 "
-    "--out results/defaults_fused --episodes 12000 --sequences RGB --decay-episodes 3000"
+    "--out {out} --episodes 12000 --sequences RGB --decay-episodes 3000"
 )
 
 
@@ -154,7 +154,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = build_page(page, git_commit(REPO))
     current = Path(args.current_code)
     if current.exists():
-        text += "\n".join(current_code_lines(load_runs(current), runs, shown(current), CURRENT_CODE_COMMAND))
+        checked = [run for run in load_runs(current) if run.variant == "remaster" and not run.config().get("overrides")]
+        command = CURRENT_CODE_COMMAND.format(out=shown(current))
+        text += "\n".join(current_code_lines(checked, runs, shown(current), command))
     # The reliability study, with the diagnostics of the rerun of seed 4's collapse
     if not args.skip_reliability:
         study = Path(args.reliability)

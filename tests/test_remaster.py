@@ -276,9 +276,10 @@ def test_max_grad_norm_clips_each_loss_gradient(max_grad_norm):
         (dict(buffer_size=10, sequence_length=25), "buffer_size"),
         (dict(buffer_size=1e5), "buffer_size must be an integer"),
         (dict(buffer_size="100"), "buffer_size must be an integer"),
-        (dict(learning_rate=-1.0), "learning_rate must be a number >= 0"),
-        (dict(actor_learning_rate=-1e-4), "actor_learning_rate must be a number >= 0"),
-        (dict(actor_learning_rate="1e-4"), "actor_learning_rate must be a number >= 0"),
+        (dict(learning_rate=-1.0), "learning_rate must be a finite number >= 0"),
+        (dict(actor_learning_rate=-1e-4), "actor_learning_rate must be a finite number >= 0"),
+        (dict(actor_learning_rate="1e-4"), "actor_learning_rate must be a finite number >= 0"),
+        (dict(learning_rate=math.inf), "learning_rate must be a finite number >= 0"),
         (dict(rho_max=0.5), "rho_max"),
         (dict(max_grad_norm=0.0), "max_grad_norm"),
         (dict(max_grad_norm=None), "max_grad_norm"),
@@ -297,6 +298,13 @@ def test_bad_arguments(kwargs, match):
 def test_an_unknown_policy_name_lists_the_choices():
     with pytest.raises(ValueError, match="policy must be one of 'MtsrnnPolicy'.*got 'MlpPolicy'.*rnn_type='lstm'"):
         ReMASTER("MlpPolicy", "SequentialTargets-v0")
+
+
+def test_learning_rates_may_be_numpy_numbers():
+    model = ReMASTER(
+        "MtsrnnPolicy", "SequentialTargets-v0", learning_rate=np.float32(3e-4), actor_learning_rate=np.int64(0)
+    )
+    assert model.lr_schedule(1.0) == pytest.approx(3e-4) and model.actor_lr_schedule(1.0) == 0.0
 
 
 def test_learning_rates_may_be_schedules():

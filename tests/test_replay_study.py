@@ -88,7 +88,9 @@ def test_the_arm_table_tests_collapses_and_the_seeds_at_the_target_against_the_b
     rows = [row("port_replay", s, "0.9000") for s in range(3)] + [row("port_replay", s, collapses=1) for s in (3, 4)]
     rows += [row("port_replay", 5, "0.9600"), row("port_replay", 6)]  # seed 6 undecided: left out
     rows += [row("original_replay", s, "0.9900") for s in range(6)]
-    base, original = replay_study.arm_rows(rows)
+    rows += [row("fresh_buffer", 0, "0.9900", collapses=1)]  # a collapse that did not stop the run: not at target
+    base, fresh, original = replay_study.arm_rows(rows)
+    assert (fresh["collapsed"], fresh["n"], fresh["at_target"]) == (1, 1, 0)
     assert (base["arm"], base["collapsed"], base["n"], base["at_target"]) == ("port_replay", 2, 6, 1)
     assert base["fisher_p"] is None and base["at_target_fisher_p"] is None
     assert (original["collapsed"], original["n"], original["at_target"]) == (0, 6, 6)

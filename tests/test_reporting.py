@@ -248,7 +248,7 @@ def test_the_check_of_phase_1_on_todays_code(tmp_path):
     ):
         run_dir = tmp_path / f"seed_{seed}"
         run_dir.mkdir()
-        sessions = [{"git_commit": "8f9a8765332ec4", "git_dirty": False, "fused_update": fused}]
+        sessions = [{"git_commit": "8f9a8765332ec4", "git_dirty": seed == 2, "fused_update": fused}]
         (run_dir / "config.json").write_text(json.dumps({"sessions": sessions}))
         runs.append(dataclasses.replace(make_run(success, finished=finished, seed=seed), run_dir=run_dir))
     reference = [make_run(np.r_[np.zeros(11000), np.full(1000, value)], seed=s) for s, value in ((0, 1), (1, 0))]
@@ -256,7 +256,8 @@ def test_the_check_of_phase_1_on_todays_code(tmp_path):
     assert "`results/check` (made and resumed by `the command`)" in text
     assert "| 0 | 8f9a876 | True | 12,000 | 1.000 | none |" in text
     assert "| 1 | 8f9a876 | True | 12,000 | 1.000 | at episode 4,075 |" in text
-    assert "| 2 | 8f9a876 | False | 500 | running | none |" in text
+    assert "| 2 | 8f9a876+dirty | False | 500 | running | none |" in text  # a dirty tree stays marked
+    assert "The runs above ran on the update in parts." in text
     p = rank_test([1.0, 1.0], [1.0, 0.0])
     assert "1 of 2 finished seeds reach 0.95 with no collapse (1 still running)" in text
     assert f"(exact Mann-Whitney p = {p:.2g})" in text

@@ -76,7 +76,7 @@ def test_a_restart_from_an_earlier_point_keeps_the_rows_it_cuts(tmp_path, uninte
     table = _abandoned_lines(load_runs(tmp_path))[1]
     # the two extra rows are not episodes the rerun logs again
     assert f"| ReMASTER | 0 | {first.episodes + 2:,} logged, the last 2 cut |" in table
-    assert run_dir.abandoned_attempts() == [(first.episodes + 2, 2, 0)]
+    assert run_dir.abandoned_attempts() == [(first.episodes + 2, 2, 0, 0)]
 
 
 def test_an_exact_resume_is_told_from_a_restart_that_changed_the_cut_episodes(tmp_path, uninterrupted):
@@ -90,12 +90,19 @@ def test_an_exact_resume_is_told_from_a_restart_that_changed_the_cut_episodes(tm
     run_dir.episodes_path.write_text("".join(log + [row.rsplit(",", 1)[0] + ",1.0\n" for row in after]))
     with pytest.warns(UserWarning, match="cuts 2 logged episodes"):
         assert run_experiment("remaster", 0, tmp_path, protocol=PROTOCOL, overrides=TINY).status == "finished"
-    assert run_dir.abandoned_attempts() == [(len(log) + 1, 2, 2)]
+    assert run_dir.abandoned_attempts() == [(len(log) + 1, 2, 2, 0)]
     from remaster_lab.reporting.page import _abandoned_lines
     from remaster_lab.reporting.runs import load_runs
 
     table = _abandoned_lines(load_runs(tmp_path))[1]
     assert f"| {len(log) + 1:,} logged, the last 2 cut, all logged again identically (a deterministic rerun) |" in table
+    # a rerun still short of the attempt's end: identical so far, the rest not logged again yet
+    run_dir.episodes_path.write_text("".join(log[:-1]))
+    assert run_dir.abandoned_attempts() == [(len(log) + 1, 3, 0, 3)]
+    run_dir.episodes_path.write_text("".join(log + [after[0]]))
+    attempt = run_dir.abandoned_attempts()[0]
+    assert attempt == (len(log) + 1, 2, 1, 1) and attempt.deterministic_so_far
+    assert "the 1 logged again so far identically, 1 not yet |" in _abandoned_lines(load_runs(tmp_path))[1]
 
 
 def test_a_checkpoint_root_outside_the_run_resumes_exactly_in_a_fresh_clone(tmp_path, monkeypatch, uninterrupted):

@@ -38,7 +38,7 @@ from remaster_lab.experiments.reliability import (
     phase1_success,
     stop_at_collapse,
 )
-from remaster_lab.experiments.run_dir import REPLAY_DEFAULTS, RunDir, RunLockedError
+from remaster_lab.experiments.run_dir import REPLAY_DEFAULTS, AbandonedAttempt, RunDir, RunLockedError
 from remaster_lab.experiments.runner import run_experiment
 from remaster_lab.reporting.runs import load_training_scalars
 from remaster_lab.reporting.statistics import FINAL_EPISODES, final_success, rank_test
@@ -148,6 +148,13 @@ COUNTED_RUNS: dict[str, tuple[str, str]] = {
 }
 
 
+def _attempt_mark(attempt: AbandonedAttempt) -> str:
+    """An abandoned attempt in the summary: its episodes, ``=`` where the rerun logged the cut ones again
+    identically, ``(N to go)`` for those not logged again yet."""
+    to_go = f"({attempt.not_rerun_yet} to go)" if attempt.not_rerun_yet else ""
+    return f"{attempt.logged}{'=' if attempt.deterministic_so_far else ''}{to_go}"
+
+
 def summarize(root: Path, last: int = FINAL_EPISODES) -> list[dict[str, Any]]:
     """
     One row per run of the study (``SUMMARY_COLUMNS``), arms in ``ARMS``' order, seeds ascending,
@@ -188,10 +195,7 @@ def summarize(root: Path, last: int = FINAL_EPISODES) -> list[dict[str, Any]]:
                     "first_collapse_episode": collapses[0].end if collapses else "",
                     "data_age_episodes": f"{np.nanmean(age):.0f}" if age.size else "",
                     "stored_transitions_end": f"{content[-1]:.0f}" if content.size else "",
-                    "abandoned_attempts": " ".join(
-                        f"{a.logged}{'=' if a.cut and a.rerun_identically == a.cut else ''}"
-                        for a in run_dir.abandoned_attempts()
-                    ),
+                    "abandoned_attempts": " ".join(_attempt_mark(a) for a in run_dir.abandoned_attempts()),
                 }
             )
     return rows
@@ -226,8 +230,11 @@ def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     def finals(arm: str) -> list[float]:
         return [float(row["final_success"]) for row in by_arm.get(arm, []) if row["final_success"] != ""]
 
-    def at_target(arm: str) -> int:
-        return sum(value >= TARGET_SUCCESS for value in finals(arm))
+    def at_target(arm: str) -> int:  # a counted earlier run may have collapsed without being stopped
+        return sum(
+            row["final_success"] != "" and float(row["final_success"]) >= TARGET_SUCCESS and int(row["collapses"]) == 0
+            for row in by_arm.get(arm, [])
+        )
 
     base_collapsed, base_n = counts(BASELINE)
     table = []
@@ -287,7 +294,8 @@ def page(root: Path) -> str:
         "Every seed ('-': unfinished; a collapsed seed is stopped; `commit`: the commits its sessions ran on; "
         "abandoned attempts: the episodes logged by each attempt that a restart from an earlier point cut, "
         "kept beside as `episodes.csv.abandoned-<time>`; `=`: the restart (from a checkpoint or from the "
-        "start) logged every cut episode again with the same values, wall time aside):",
+        "start) logged every cut episode again with the same values, wall time aside; `(N to go)`: N cut episodes "
+        "not logged again yet):",
         "",
         "| arm | seed | commit | episodes | final success | collapses | first collapse | age of data (episodes) "
         "| stored transitions at the end | abandoned attempts |",

@@ -67,6 +67,12 @@ class AbandonedAttempt(NamedTuple):
     cut: int  # the last of them that the restart cut: those after the rows it shares with episodes.csv
     rerun_identically: int  # of the cut ones, how many episodes.csv logged again with the same values
     # (all but the wall time), in order from the first: all of them where the rerun was deterministic
+    not_rerun_yet: int  # of the cut ones, how many lie beyond the end of episodes.csv (0 once it is past them)
+
+    @property
+    def deterministic_so_far(self) -> bool:
+        """Whether every cut episode that episodes.csv has logged again is the same (and there was one)."""
+        return 0 < self.rerun_identically == self.cut - self.not_rerun_yet
 #: File name of the model at the end of phase k (``RunDir.phase_model``).
 PHASE_MODEL_PATTERN = "model_phase{}.zip"
 #: Episodes between two TensorBoard dumps of a run; a dump holds the last update's ``train/`` statistics.
@@ -379,7 +385,7 @@ class RunDir:
             shared = next((i for i, (a, b) in enumerate(zip(rows, kept)) if a != b), min(len(rows), len(kept)))
             cut = list(zip(rows[shared:], kept[shared:]))
             rerun = next((i for i, (a, b) in enumerate(cut) if values(a) != values(b)), len(cut))
-            attempts.append(AbandonedAttempt(len(rows), len(rows) - shared, rerun))
+            attempts.append(AbandonedAttempt(len(rows), len(rows) - shared, rerun, max(len(rows) - len(kept), 0)))
         return attempts
 
     def abandoned_logs(self) -> list[Path]:

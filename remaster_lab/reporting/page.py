@@ -20,7 +20,7 @@ import numpy as np
 from remaster_lab.analysis.consistency import table_markdown
 from remaster_lab.experiments.reliability import find_collapses
 from remaster_lab.experiments.replay_study import run_commits
-from remaster_lab.experiments.run_dir import LOG_INTERVAL_EPISODES, AbandonedAttempt, RunDir
+from remaster_lab.experiments.run_dir import CONFIG_FILE, LOG_INTERVAL_EPISODES, AbandonedAttempt, RunDir, read_json
 from remaster_lab.reporting.analyses import ClampReport
 from remaster_lab.reporting.claims import claims_rows
 from remaster_lab.reporting.metrics import DIAGNOSTIC_TAIL, EARLY_EPISODES, LEARNED_AT, REPORTED_VARIANTS
@@ -204,10 +204,14 @@ def _success_section(report: PaperResults) -> list[str]:
 
 def _attempt_text(attempt: AbandonedAttempt) -> str:
     text = f"{attempt.logged:,} logged, the last {attempt.cut:,} cut"
-    if attempt.cut and attempt.rerun_identically == attempt.cut:
+    if attempt.deterministic_so_far and not attempt.not_rerun_yet:
         return text + ", all logged again identically (a deterministic rerun)"
+    if attempt.deterministic_so_far:
+        return text + (
+            f", the {attempt.rerun_identically:,} logged again so far identically, {attempt.not_rerun_yet:,} not yet"
+        )
     if attempt.rerun_identically:
-        return text + f", the first {attempt.rerun_identically:,} logged again identically"
+        return text + f", the first {attempt.rerun_identically:,} logged again identically, then a different one"
     return text
 
 
@@ -381,6 +385,13 @@ def build_page(
     return "\n".join(lines)
 
 
+def _short_commit(commit: str) -> str:
+    """A ``run_commits`` entry with its hash cut to 7 characters, ``+dirty`` and names such as
+    ``unrecorded`` kept."""
+    head, plus, rest = commit.partition("+")
+    return (head[:7] if all(ch in "0123456789abcdef" for ch in head) else head) + plus + rest
+
+
 def current_code_lines(
     runs: Sequence[RunData], reference: Sequence[RunData], results: str, command: str, target: float = 0.95
 ) -> list[str]:
@@ -396,9 +407,17 @@ def current_code_lines(
     :param command: The command that made (and resumes) the check's runs.
     :param target: The final success a seed must reach without a collapse (the paper's 0.95).
     """
+    def sessions(run: RunData) -> list[dict[str, Any]]:
+        return (read_json(run.run_dir / CONFIG_FILE) or {}).get("sessions", [])
+
+    fused_above = {bool(s.get("fused_update")) for run in reference for s in sessions(run)}
+    in_parts = "ran on the update in parts"  # also runs recorded before the fused update existed
+    above = {frozenset(): in_parts, frozenset({False}): in_parts, frozenset({True}): "ran on the fused update"}.get(
+        frozenset(fused_above), "ran on the update in parts, some on the fused update"
+    )
     lines = [
         "\n## Phase 1 on today's code\n",
-        "The runs above ran on the update in parts. The fused update, the default since 2026-12-23, is "
+        f"The runs above {above}. The fused update, the default since 2026-12-23, is "
         "the same update (equal to float32 rounding with the noise given, `tests/test_fused_update.py`), "
         "but draws the neuronal noise from its own generator, so a seeded run on it is another sample, "
         f"not the same run. Phase 1 at today's defaults on it, from `{results}` (made and resumed by "
@@ -408,8 +427,7 @@ def current_code_lines(
     for run in sorted(runs, key=lambda r: r.seed):
         success = run.success.get(1, np.array([]))
         collapses = find_collapses(success)
-        sessions = run.config().get("sessions", [])
-        fused = sorted({str(s.get("fused_update")) for s in sessions})
+        fused = sorted({str(s.get("fused_update")) for s in sessions(run)})
         finished = run.complete(1)
         final = run.final_success(1) if finished else math.nan
         if finished:
@@ -418,7 +436,7 @@ def current_code_lines(
         rows.append(
             [
                 run.seed,
-                " ".join(c[:7] for c in run_commits(RunDir(run.run_dir))),
+                " ".join(_short_commit(c) for c in run_commits(RunDir(run.run_dir))),
                 ", ".join(fused),
                 f"{len(success):,}",
                 f"{final:.3f}" if finished else "running",

@@ -301,10 +301,13 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         for name in ("learning_rate", "actor_learning_rate"):
             rate = getattr(self, name)
             number = isinstance(rate, (int, float, np.number)) and not isinstance(rate, bool)
-            if not (callable(rate) or (number and rate >= 0)):
+            if not (callable(rate) or (number and 0 <= rate < math.inf)):
                 raise ValueError(
-                    f"{name} must be a number >= 0 or a schedule (a callable of the remaining progress), got {rate!r}"
+                    f"{name} must be a finite number >= 0 or a schedule (a callable of the remaining progress), "
+                    f"got {rate!r}"
                 )
+            if number:
+                setattr(self, name, float(rate))  # SB3's FloatSchedule takes a Python float, not a numpy one
         if not (isinstance(self.learning_starts, (int, np.integer)) and self.learning_starts >= 0):
             raise ValueError(f"learning_starts must be an integer >= 0, got {self.learning_starts!r}")
         if not self.rho_max >= 1.0:
