@@ -130,10 +130,13 @@ def padded_content(steps: Sequence[int], buffer_size: int = 500_000, sequence_le
 
 
 # ----- summary -------------------------------------------------------------------------------------
-def run_commits(run_dir: RunDir) -> list[str]:
-    """The commits the run's sessions ran on, in order, without repeats (``+dirty`` where changed)."""
+def run_commits(run_dir: RunDir, digits: int | None = None) -> list[str]:
+    """The commits the run's sessions ran on, in order, without repeats (``+dirty`` where changed), each
+    hash cut to its first ``digits`` characters (None: whole)."""
     sessions = (run_dir.read_config() or {}).get("sessions", [])
-    commits = [f"{s.get('git_commit') or 'unknown'}{'+dirty' if s.get('git_dirty') else ''}" for s in sessions]
+    commits = [
+        f"{(s.get('git_commit') or 'unknown')[:digits]}{'+dirty' if s.get('git_dirty') else ''}" for s in sessions
+    ]
     return list(dict.fromkeys(commits)) or ["unrecorded"]
 
 
@@ -188,7 +191,7 @@ def summarize(root: Path, last: int = FINAL_EPISODES) -> list[dict[str, Any]]:
                 {
                     "arm": arm,
                     "seed": int(seed_dir.name.split("_")[1]),
-                    "commit": " ".join(commit[:12] for commit in run_commits(run_dir)) if own else "counted",
+                    "commit": " ".join(run_commits(run_dir, 12)) if own else "counted",
                     "episodes": len(success),
                     "final_success": f"{final_success(success, last):.4f}" if finished else "",
                     "collapses": len(collapses),
@@ -215,9 +218,9 @@ def decided(row: Mapping[str, Any]) -> bool:
 
 
 def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Per arm with decided seeds: collapses and the seeds at >= 0.95 (a seed that collapsed is stopped, so
-    these have none), each with Fisher's exact test against the baseline, final success of the finished
-    seeds (exact Mann-Whitney against the baseline) and the mean age of data."""
+    """Per arm with decided seeds: collapses and the seeds that end at >= 0.95 without one, each with
+    Fisher's exact test against the baseline, final success of the finished seeds (exact Mann-Whitney
+    against the baseline) and the mean age of data."""
     by_arm: dict[str, list[Mapping[str, Any]]] = {}
     for row in rows:
         if decided(row):
@@ -237,6 +240,7 @@ def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         )
 
     base_collapsed, base_n = counts(BASELINE)
+    base_reached = at_target(BASELINE)
     table = []
     for arm in ARMS:
         if arm not in by_arm:
@@ -245,7 +249,7 @@ def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         values = finals(arm)
         ages = [float(row["data_age_episodes"]) for row in by_arm[arm] if row["data_age_episodes"] != ""]
         fisher = target_fisher = rank = None
-        reached, base_reached = at_target(arm), at_target(BASELINE)
+        reached = at_target(arm)
         if arm != BASELINE and base_n:
             fisher = fisher_exact(collapsed, n - collapsed, base_collapsed, base_n - base_collapsed)
             target_fisher = fisher_exact(reached, n - reached, base_reached, base_n - base_reached)

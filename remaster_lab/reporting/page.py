@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 
 from remaster_lab.analysis.consistency import table_markdown
-from remaster_lab.experiments.reliability import find_collapses
+from remaster_lab.experiments.reliability import TARGET_SUCCESS, find_collapses
 from remaster_lab.experiments.replay_study import run_commits
-from remaster_lab.experiments.run_dir import CONFIG_FILE, LOG_INTERVAL_EPISODES, AbandonedAttempt, RunDir, read_json
+from remaster_lab.experiments.run_dir import LOG_INTERVAL_EPISODES, AbandonedAttempt, RunDir
 from remaster_lab.reporting.analyses import ClampReport
 from remaster_lab.reporting.claims import claims_rows
 from remaster_lab.reporting.metrics import DIAGNOSTIC_TAIL, EARLY_EPISODES, LEARNED_AT, REPORTED_VARIANTS
@@ -385,15 +385,9 @@ def build_page(
     return "\n".join(lines)
 
 
-def _short_commit(commit: str) -> str:
-    """A ``run_commits`` entry with its hash cut to 7 characters, ``+dirty`` and names such as
-    ``unrecorded`` kept."""
-    head, plus, rest = commit.partition("+")
-    return (head[:7] if all(ch in "0123456789abcdef" for ch in head) else head) + plus + rest
-
-
 def current_code_lines(
-    runs: Sequence[RunData], reference: Sequence[RunData], results: str, command: str, target: float = 0.95
+    runs: Sequence[RunData], reference: Sequence[RunData], results: str, command: str,
+    target: float = TARGET_SUCCESS,
 ) -> list[str]:
     """
     The page's check of phase 1 on today's code: every seed of ``runs`` (ReMASTER at the defaults, made
@@ -408,7 +402,7 @@ def current_code_lines(
     :param target: The final success a seed must reach without a collapse (the paper's 0.95).
     """
     def sessions(run: RunData) -> list[dict[str, Any]]:
-        return (read_json(run.run_dir / CONFIG_FILE) or {}).get("sessions", [])
+        return (RunDir(run.run_dir).read_config() or {}).get("sessions", [])
 
     fused_above = {bool(s.get("fused_update")) for run in reference for s in sessions(run)}
     in_parts = "ran on the update in parts"  # also runs recorded before the fused update existed
@@ -436,7 +430,7 @@ def current_code_lines(
         rows.append(
             [
                 run.seed,
-                " ".join(_short_commit(c) for c in run_commits(RunDir(run.run_dir))),
+                " ".join(run_commits(RunDir(run.run_dir), 7)),
                 ", ".join(fused),
                 f"{len(success):,}",
                 f"{final:.3f}" if finished else "running",
