@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 
 from remaster_lab.analysis.recording import EpisodeRecording, env_geometry, record_episodes
-from sb3_remaster.envs import COLOURS, ENV_ID
+from sb3_remaster.envs import COLOURS, ENV_ID, SequentialTargetsEnv
 
 
 def segment_midpoints(reach_steps: Sequence[int]) -> np.ndarray:
@@ -66,7 +66,7 @@ def make_scenes(
     """
     env = gym.make(ENV_ID, **dict(env_kwargs or {}))
     if min_robot_distance is None:
-        min_robot_distance = env.unwrapped.target_radius + 0.6
+        min_robot_distance = cast(SequentialTargetsEnv, env.unwrapped).target_radius + 0.6
     scenes: list[dict[str, Any]] = []
     s = seed
     try:

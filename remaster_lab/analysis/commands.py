@@ -211,7 +211,7 @@ def consistency(
         )
         fallback = select == "auto" and chosen_select != "successful"
         note = result["selection"] + (" (fallback: fewer than 2 successful)" if fallback else "")
-        levels: dict[str, float] = result["levels"]  # type: ignore[assignment]
+        levels = result["levels"]
         for level_name, value in levels.items():
             per_agent.append(
                 {

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -131,6 +131,14 @@ def profile_consistency(
     return value, per_neuron
 
 
+class RecordingConsistency(TypedDict):
+    """What ``recording_consistency`` measured."""
+
+    levels: dict[str, float]  # level name -> consistency (NaN with fewer than 2 episodes)
+    n_episodes: int  # the episodes selected
+    selection: str  # which episodes, in words
+
+
 def recording_consistency(
     recording: EpisodeRecording,
     select: str = "successful",
@@ -138,7 +146,7 @@ def recording_consistency(
     n_steps: int = N_NORMALISED_STEPS,
     center: bool = False,
     every: int | None = None,
-) -> dict[str, object]:
+) -> RecordingConsistency:
     """
     Consistency of every level of one recording (one agent).
 
@@ -184,7 +192,7 @@ def build_table(per_agent: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     groups: dict[tuple[str, str, str], list[Mapping[str, Any]]] = {}
     for row in per_agent:
         groups.setdefault((row["variant"], row["level"], row["phase"]), []).append(row)
-    table = []
+    table: list[dict[str, Any]] = []
     for (variant, level, phase), rows in groups.items():
         mean, std, n = summarise([float(r["consistency"]) for r in rows])
         number = paper_phase(phase)

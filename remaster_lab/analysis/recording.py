@@ -28,7 +28,7 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -37,6 +37,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_remaster.common.recurrent_cores import LSTMCore
 from sb3_remaster.envs import COLOURS, ENV_ID, SequentialTargetsEnv
+
+if TYPE_CHECKING:
+    from sb3_remaster import ReMASTER
 
 FORMAT_VERSION = 1
 
@@ -317,7 +320,7 @@ class EpisodeRecording:
         if not path.endswith(".npz"):
             path += ".npz"
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        arrays: dict[str, np.ndarray] = dict(
+        arrays: dict[str, Any] = dict(  # Any: numpy types savez's **kwds as its allow_pickle flag
             meta_json=np.array(json.dumps({**self.meta, "format_version": FORMAT_VERSION})),
             episode_offsets=self.episode_offsets,
             actions=self.actions,
@@ -503,8 +506,9 @@ def record_episodes(
     low, high = policy.action_space.low, policy.action_space.high
     batch_size = max(1, min(int(batch_size), n_episodes))
     envs = [gym.make(ENV_ID, **env_kwargs) for _ in range(batch_size)]
-    sequence = envs[0].unwrapped.sequence
-    geometry = {"field_size": envs[0].unwrapped.field_size, "target_radius": envs[0].unwrapped.target_radius}
+    scene_env = cast(SequentialTargetsEnv, envs[0].unwrapped)
+    sequence = scene_env.sequence
+    geometry = {"field_size": scene_env.field_size, "target_radius": scene_env.target_radius}
     episodes: list[dict[str, Any]] = []
     policy.set_training_mode(False)
     try:
@@ -579,7 +583,8 @@ def _record_batch(
     b = len(ids)
     obs_list, eps = [], []
     for env, i in zip(envs, ids):
-        obs, info = env.reset(seed=seed + i, options=options_list[i])
+        options = options_list[i]
+        obs, info = env.reset(seed=seed + i, options=None if options is None else dict(options))
         obs_list.append(obs)
         eps.append(_new_episode(info, n_levels, episode_index_start + i, seed + i))
     obs_arr = np.stack(obs_list).astype(np.float32)
@@ -704,6 +709,8 @@ class RecordEpisodesCallback(BaseCallback):
     :param meta: Extra metadata (``variant``, ``phase``, ``agent``).
     """
 
+    model: ReMASTER
+
     def __init__(
         self,
         every_k_episodes: int,
@@ -810,12 +817,12 @@ class RecordEpisodesCallback(BaseCallback):
             number = self._episode_counter
             self._episode_counter += 1
             if number % self.every_k_episodes == 0:
-                if self.mode == "training" and self._current[i] is not None:
-                    ep = self._current[i]
-                    ep["terminated"] = not bool(infos[i].get("TimeLimit.truncated", False))
-                    ep["success"] = bool(infos[i].get("is_success", False))
-                    ep["episode_index"] = number
-                    self.episodes.append(_finish_episode(ep, self.sequence))
+                finished = self._current[i] if self.mode == "training" else None
+                if finished is not None:
+                    finished["terminated"] = not bool(infos[i].get("TimeLimit.truncated", False))
+                    finished["success"] = bool(infos[i].get("is_success", False))
+                    finished["episode_index"] = number
+                    self.episodes.append(_finish_episode(finished, self._env_kwargs["sequence"]))
                     self._unsaved += 1
                 elif self.mode == "rollout":
                     rec = record_episodes(

@@ -114,7 +114,8 @@ def resolve_settings(
     policy_kwargs = dict(variant.policy_kwargs)
     env_kwargs: dict[str, Any] = {}
     applied: dict[str, Any] = {}
-    unscoped, scoped = [], []
+    unscoped: list[tuple[str, str, Any]] = []  # (scope, name, value)
+    scoped: list[tuple[str, str, Any]] = []
     for key, value in (overrides or {}).items():
         scope, _, name = str(key).rpartition(":")
         if scope and scope not in VARIANTS and scope != variant.name:

@@ -88,7 +88,8 @@ def plot_results(
     if not phases:
         raise ValueError(f"no finished phase in the runs under {root}")
     names = variant_order(run.variant for run in runs)
-    colours = list(matplotlib.colormaps["tab10"].colors) + list(matplotlib.colormaps["Dark2"].colors)
+    # qualitative maps are ListedColormaps, whose colours the Colormap base type does not declare
+    colours = [colour for name in ("tab10", "Dark2") for colour in matplotlib.colormaps[name].colors]  # type: ignore[attr-defined]
     registry = list(VARIANTS)
     colour_of = {
         name: colours[(registry.index(name) if name in registry else len(registry) + i) % len(colours)]

@@ -118,14 +118,14 @@ def padded_content(steps: Sequence[int], buffer_size: int = 500_000, sequence_le
     with these episode lengths: each episode charges its steps plus ``sequence_length - 1`` rows.
     How ``FRESH_BUFFER_SIZE`` was measured from the ``original_replay`` runs' ``episodes.csv``.
     """
-    steps = np.asarray(steps, dtype=np.int64)
-    charged, real = np.cumsum(steps + sequence_length - 1), np.cumsum(steps)
-    starts = charged - steps - (sequence_length - 1)  # each episode's first row
+    lengths = np.asarray(steps, dtype=np.int64)
+    charged, real = np.cumsum(lengths + sequence_length - 1), np.cumsum(lengths)
+    starts = charged - lengths - (sequence_length - 1)  # each episode's first row
     overwritten = charged - buffer_size  # rows before this one are gone
     # the oldest episode with a row left, and how many of its real rows are gone
     oldest = np.searchsorted(charged, overwritten, side="right")
     before = np.where(oldest > 0, real[np.maximum(oldest - 1, 0)], 0)
-    cut = np.clip(overwritten - starts[oldest], 0, steps[oldest])
+    cut = np.clip(overwritten - starts[oldest], 0, lengths[oldest])
     return real - before - cut
 
 

@@ -187,6 +187,8 @@ class _ProtocolCallback(BaseCallback):
     then it ends ``learn`` at the step after (which is neither logged nor stored).
     """
 
+    model: ReMASTER
+
     def __init__(self, run: _Run, phase: Phase) -> None:
         super().__init__()
         self.run = run
@@ -587,8 +589,8 @@ def _stop_on_signals(run: _Run, enabled: bool):
     try:
         yield
     finally:
-        for signum, old in previous.items():
-            signal.signal(signum, old)
+        for number, old in previous.items():
+            signal.signal(number, old)
 
 
 def _extend_run(

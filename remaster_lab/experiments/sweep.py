@@ -131,7 +131,7 @@ class _Display:
         self.progress.__enter__()
         return self
 
-    def __exit__(self, *args: object) -> None:
+    def __exit__(self, *args: Any) -> None:
         self.refresh()
         self.progress.__exit__(*args)
 

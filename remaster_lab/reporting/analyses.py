@@ -43,7 +43,7 @@ def consistency_rows(runs: Sequence[RunData], episodes: int, seed: int) -> list[
                 meta={"phase": sequence, "agent": f"{run.variant}/seed_{run.seed}"},
             )
             result = recording_consistency(recording, "successful")
-            for level, value in result["levels"].items():  # type: ignore[union-attr]
+            for level, value in result["levels"].items():
                 rows.append(
                     {
                         "variant": recording.meta["variant"],

@@ -49,7 +49,7 @@ DIAGNOSTIC_PLOT_ROWS = {
 DIAGNOSTIC_TAIL = 0.2
 
 
-def final_table(runs: Sequence[RunData], last: int = FINAL_EPISODES) -> list[dict[str, Any]]:
+def final_table(runs: Sequence[RunData], last: int = FINAL_EPISODES) -> list[dict[Any, Any]]:
     """
     Final success rate per variant and phase: the mean success over the last ``last`` episodes of
     the phase, per seed, then mean, S.E.M. and number of seeds. Only runs that finished the phase
@@ -58,7 +58,7 @@ def final_table(runs: Sequence[RunData], last: int = FINAL_EPISODES) -> list[dic
     phases = sorted({phase for run in runs for phase in run.finished_phases if plotted(run, phase)})
     table = []
     for name in variant_order(run.variant for run in runs):
-        row: dict[str, Any] = {"variant": name, "label": label(name)}
+        row: dict[Any, Any] = {"variant": name, "label": label(name)}  # then each phase by its number
         for phase in phases:
             row[phase] = mean_sem(
                 run.final_success(phase, last)
