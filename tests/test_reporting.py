@@ -251,6 +251,10 @@ def test_the_check_of_phase_1_on_todays_code(tmp_path):
         sessions = [{"git_commit": "8f9a8765332ec4", "git_dirty": seed == 2, "fused_update": fused}]
         (run_dir / "config.json").write_text(json.dumps({"sessions": sessions}))
         runs.append(dataclasses.replace(make_run(success, finished=finished, seed=seed), run_dir=run_dir))
+    # seed 2 restarted from its first episode's checkpoint and has logged the cut one again identically
+    header, first, second = "episode,success,wall_time\n", "1,1,10.0\n", "2,1,11.0\n"
+    (tmp_path / "seed_2" / "episodes.csv").write_text(header + first + "2,1,20.0\n")
+    (tmp_path / "seed_2" / "episodes.csv.abandoned-1798182107").write_text(header + first + second)
     reference = [make_run(np.r_[np.zeros(11000), np.full(1000, value)], seed=s) for s, value in ((0, 1), (1, 0))]
     text = "\n".join(current_code_lines(runs, reference, "results/check", "the command"))
     assert "`results/check` (made and resumed by `the command`)" in text
@@ -261,3 +265,5 @@ def test_the_check_of_phase_1_on_todays_code(tmp_path):
     p = rank_test([1.0, 1.0], [1.0, 0.0])
     assert "1 of 2 finished seeds reach 0.95 with no collapse (1 still running)" in text
     assert f"(exact Mann-Whitney p = {p:.2g})" in text
+    assert "| ReMASTER | 2 | 2 logged, the last 1 cut, all logged again identically (a deterministic rerun) |" in text
+    assert text.count("Abandoned attempts") == 1  # seeds 0 and 1 have none

@@ -393,7 +393,8 @@ def current_code_lines(
     The page's check of phase 1 on today's code: every seed of ``runs`` (ReMASTER at the defaults, made
     after a change that gives seeded runs another noise stream, such as the fused update) with its
     commits, whether its update was fused, its final success and collapses, and an exact Mann-Whitney
-    test of the finished seeds' final success against ``reference``'s (the page's phase-1 runs).
+    test of the finished seeds' final success against ``reference``'s (the page's phase-1 runs); then
+    their abandoned attempts.
 
     :param runs: The runs of the check (one variant, phase 1).
     :param reference: The page's runs; their ReMASTER seeds that finished phase 1 are the reference.
@@ -459,4 +460,4 @@ def current_code_lines(
             f"(exact Mann-Whitney p = {p:.2g})"
         )
     lines.append(summary + ".\n")
-    return lines
+    return lines + _abandoned_lines(runs)
