@@ -267,3 +267,5 @@ def test_the_check_of_phase_1_on_todays_code(tmp_path):
     assert f"(exact Mann-Whitney p = {p:.2g})" in text
     assert "| ReMASTER | 2 | 2 logged, the last 1 cut, all logged again identically (a deterministic rerun) |" in text
     assert text.count("Abandoned attempts") == 1  # seeds 0 and 1 have none
+    all_finished = "\n".join(current_code_lines(runs[:2], reference, "results/check", "the command"))
+    assert "1 of 2 finished seeds reach 0.95 with no collapse; final success" in all_finished

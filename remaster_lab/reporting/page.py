@@ -444,12 +444,12 @@ def current_code_lines(
         )
     )
     reference_finals = [r.final_success(1) for r in reference if r.variant == "remaster" and r.complete(1)]
-    running = f"{len(rows) - len(finals)} still running"
+    running = f" ({len(rows) - len(finals)} still running)" if len(rows) > len(finals) else ""
     summary = (
         f"\n{passed} of {len(finals)} finished seed{'s' if len(finals) != 1 else ''} reach {target:g} with no "
-        f"collapse ({running})"
+        f"collapse{running}"
         if finals
-        else f"\nNo seed has finished phase 1 yet ({running})"
+        else f"\nNo seed has finished phase 1 yet{running}"
     )
     if finals:
         summary += f"; final success {_fmt(*mean_sem(finals))}"
