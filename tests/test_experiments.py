@@ -630,6 +630,21 @@ def test_a_run_without_its_checkpoint_restarts_after_its_last_finished_phase(tmp
     assert list(log["phase"]) == [1] * 3 + [2] * 3 + [3] * 3 and list(log["episode"]) == list(range(9))
 
 
+def test_a_run_whose_episode_log_is_gone_is_refused_not_started_over(tmp_path):
+    """A run directory with its progress but not its episodes.csv (and no checkpoint): the logged
+    episodes exist elsewhere or are lost, and a start-over would hide that."""
+    import shutil
+
+    stopped = run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY, stop_at_timesteps=150)
+    assert stopped.status == "interrupted" and stopped.episodes == 6
+    run_dir = tmp_path / "remaster" / "seed_0"
+    shutil.rmtree(run_dir / "checkpoint")
+    (run_dir / "episodes.csv").unlink()
+    with pytest.raises(FileNotFoundError, match=r"episodes.csv is missing, but progress.json records 6 logged"):
+        run_experiment("remaster", 0, tmp_path, protocol=TINY_PROTOCOL, overrides=TINY)
+    assert not (run_dir / "episodes.csv").exists() and not list(run_dir.glob("episodes.csv.abandoned-*"))
+
+
 def test_training_scalars_of_a_resumed_run(tmp_path):
     """A resume repeats the steps after its checkpoint: the later session's values replace them, for
     every tag from the first step the session logged anything at."""

@@ -266,6 +266,7 @@ def test_the_check_of_phase_1_on_todays_code(tmp_path):
     assert "1 of 2 finished seeds reach 0.95 with no collapse (1 still running)" in text
     assert f"(exact Mann-Whitney p = {p:.2g})" in text
     assert "| ReMASTER | 2 | 2 logged, the last 1 cut, all logged again identically (a deterministic rerun) |" in text
-    assert text.count("Abandoned attempts") == 1  # seeds 0 and 1 have none
+    assert "| ReMASTER | 0 |" not in text and "| ReMASTER | 1 |" not in text  # seeds 0 and 1 have none
     all_finished = "\n".join(current_code_lines(runs[:2], reference, "results/check", "the command"))
     assert "1 of 2 finished seeds reach 0.95 with no collapse; final success" in all_finished
+    assert "No run has an abandoned attempt" in all_finished and "Abandoned attempts:" not in all_finished

@@ -583,8 +583,7 @@ def _record_batch(
     b = len(ids)
     obs_list, eps = [], []
     for env, i in zip(envs, ids):
-        options = options_list[i]
-        obs, info = env.reset(seed=seed + i, options=None if options is None else dict(options))
+        obs, info = env.reset(seed=seed + i, options=cast("dict[str, Any] | None", options_list[i]))
         obs_list.append(obs)
         eps.append(_new_episode(info, n_levels, episode_index_start + i, seed + i))
     obs_arr = np.stack(obs_list).astype(np.float32)

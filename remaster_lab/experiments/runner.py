@@ -377,8 +377,19 @@ class _Run:
         logged nothing, or that has no finished phase to restart after: it starts over, and its log
         is kept beside as ``episodes.csv.abandoned-<time>``, never overwritten. The generators of
         the finished phase's end are not kept with its model: the restart draws from new seeds.
+
+        :raises FileNotFoundError: if ``episodes.csv`` is gone from a run whose ``progress.json`` says it
+            logged episodes (say a copy of the run without its log): a start-over would look like a
+            new run and lose them.
         """
         log = self.run_dir.read_episodes()
+        logged = int((self.run_dir.read_progress() or {}).get("episodes") or 0)
+        if log is None and logged:
+            raise FileNotFoundError(
+                f"{self.run_dir.episodes_path} is missing, but {self.run_dir.progress_path.name} records {logged:,} "
+                f"logged episodes: restore the log (e.g. from git) to resume the run, or remove {self.run_dir.root} "
+                "to start it over"
+            )
         if log is None or not log["phase"].size:
             return None
         current = int((self.run_dir.read_progress() or {}).get("phase") or 0)
