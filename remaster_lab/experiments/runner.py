@@ -383,7 +383,8 @@ class _Run:
             new run and lose them.
         """
         log = self.run_dir.read_episodes()
-        logged = int((self.run_dir.read_progress() or {}).get("episodes") or 0)
+        progress = self.run_dir.read_progress() or {}
+        logged = int(progress.get("episodes") or 0)
         if log is None and logged:
             raise FileNotFoundError(
                 f"{self.run_dir.episodes_path} is missing, but {self.run_dir.progress_path.name} records {logged:,} "
@@ -392,7 +393,7 @@ class _Run:
             )
         if log is None or not log["phase"].size:
             return None
-        current = int((self.run_dir.read_progress() or {}).get("phase") or 0)
+        current = int(progress.get("phase") or 0)
         finished = [
             phase
             for phase in self.phases
