@@ -112,10 +112,10 @@ def enqueue(
     space = search_space()
     base: dict[str, Any] = {}
     if best_of:
-        finished = study_of(best_of, tuning_dir, create=False).get_trials(states=[TrialState.COMPLETE])
-        if not finished:
+        best_study = study_of(best_of, tuning_dir, create=False)
+        if not best_study.get_trials(states=[TrialState.COMPLETE]):
             raise ValueError(f"--best-of: the study of {best_of} has no finished trial yet")
-        base = max(finished, key=lambda trial: trial.value).params
+        base = best_study.best_trial.params  # the finished trial of the highest value (a maximising study)
     params = trial_params(space, base, assignments)
     tuning_dir.mkdir(parents=True, exist_ok=True)
     study = study_of(env_id, tuning_dir, create=True)

@@ -71,7 +71,8 @@ def paired_times(
             fn()
             wall[i, j] = time.perf_counter() - start
             cpu[i, j] = time.thread_time() - start_cpu
-    return (*(float(v) for v in reduce(cpu, axis=0)), *(float(v) for v in reduce(wall, axis=0)))
+    (cpu_torch, cpu_kernel), (wall_torch, wall_kernel) = reduce(cpu, axis=0), reduce(wall, axis=0)
+    return float(cpu_torch), float(cpu_kernel), float(wall_torch), float(wall_kernel)
 
 
 def compile_probe() -> None:
@@ -175,8 +176,10 @@ def main() -> None:
     T, B = SEQ_LEN + 1, 3 * N_SEQ
     x_t = th.randn(T, B, INPUT_DIM, dtype=th_dtype)
     state_t = tuple(th.randn(B, n, dtype=th_dtype) * 0.3 for n in core.state_sizes)
-    noise_t = core.draw_noise(T, B)
-    noise_t = [n.to(th_dtype) for n in noise_t]
+    noise_t = []
+    for n in core.draw_noise(T, B):
+        assert n is not None  # every level of a noisy core has noise
+        noise_t.append(n.to(th_dtype))
 
     def torch_forward():
         with th.no_grad():
@@ -300,9 +303,10 @@ def main() -> None:
     # ---- LSTM ----
     lstm = LSTMCore(INPUT_DIM, LSTM_UNITS).to(th_dtype)
     H = LSTM_UNITS
-    w_ih = lstm.lstm.weight_ih_l0.detach().numpy()
-    w_hh = lstm.lstm.weight_hh_l0.detach().numpy()
-    bias = (lstm.lstm.bias_ih_l0 + lstm.lstm.bias_hh_l0).detach().numpy()
+    w_ih = lstm.lstm.weight_ih_l0.detach().numpy()  # type: ignore[operator]
+    w_hh = lstm.lstm.weight_hh_l0.detach().numpy()  # type: ignore[operator]
+    # nn.LSTM's weights are attributes that torch's stubs type as Tensor | Module
+    bias = (lstm.lstm.bias_ih_l0 + lstm.lstm.bias_hh_l0).detach().numpy()  # type: ignore[operator]
     lstm_state_t = (th.randn(B, H, dtype=th_dtype) * 0.3, th.randn(B, H, dtype=th_dtype) * 0.3)
 
     def torch_lstm_forward():

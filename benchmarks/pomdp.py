@@ -321,7 +321,7 @@ def run_one(
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import sync_envs_normalization
+    from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
     algo = benchmarked_algo(label, options.params)
     budget, interval = settings["budget"], settings["interval"]
@@ -348,12 +348,17 @@ def run_one(
         device="cpu",
         config=conf,
     )
-    model, _ = manager.setup_experiment()
+    setup = manager.setup_experiment()
+    assert setup is not None  # None only when the manager optimises hyperparameters, which it does not here
+    model, _ = setup
     checkpoint = checkpoint_dir(options.log_folder, env_id, label, seed)
     resumes = 0 if resume is None else resume["resumes"] + 1
     if resume is not None:
         model = resume_model(model, checkpoint, resume_seed(seed, resumes))
         print(f"  resumed at {model.num_timesteps} steps from {checkpoint} (resume {resumes})", flush=True)
+    env = model.get_env()
+    assert env is not None  # the manager made the model with its env
+    train_env: VecEnv = env
     eval_env = manager.create_envs(options.n_eval_envs, eval_env=True)
     out = Path(options.out)
 
@@ -372,7 +377,7 @@ def run_one(
 
         def evaluate(self) -> None:
             began = time.perf_counter()
-            sync_envs_normalization(self.model.get_env(), eval_env)
+            sync_envs_normalization(train_env, eval_env)
             returns, _ = evaluate_policy(
                 self.model,
                 eval_env,
@@ -430,15 +435,17 @@ def run_one(
             return True
 
     # manager.learn's model.learn, going on from a checkpoint's step (the schedules' progress too:
-    # it is num_timesteps / budget)
+    # it is num_timesteps / budget); log_interval=None logs nothing (SB3 checks for None, though
+    # its signature says int)
     evaluations = Evaluations()
-    model.learn(budget - model.num_timesteps, callback=[evaluations, *manager.callbacks], log_interval=None,
+    model.learn(budget - model.num_timesteps, callback=[evaluations, *manager.callbacks],
+                log_interval=None,  # type: ignore[arg-type]
                 reset_num_timesteps=resume is None)  # fmt: skip
     manager.save_trained_model(model)  # before the last row, which marks the run finished
     if evaluations.last_eval < budget <= model.num_timesteps:
         evaluations.num_timesteps = model.num_timesteps
         evaluations.evaluate()
-    model.env.close()
+    train_env.close()
     eval_env.close()
     remove_checkpoint(checkpoint)
 

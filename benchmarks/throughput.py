@@ -28,6 +28,7 @@ import os
 import platform
 import sys
 import time
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -259,7 +260,7 @@ def main() -> None:
 
     # Collection without updates: what ReMASTER's step costs beside SB3 SAC's (MlpPolicy) in the
     # same loop; the rest of a step beyond acting and the env is storing and SB3's own loop
-    no_updates = dict(learning_starts=10**9, seed=0)
+    no_updates: dict[str, Any] = dict(learning_starts=10**9, seed=0)
     collect = collection_us(ReMASTER("MtsrnnPolicy", ENV_ID, **no_updates), steps)
     report("collect_us", collect, "us per env step (no updates)")
     sac_collect = collection_us(SAC("MlpPolicy", ENV_ID, **no_updates), steps)

@@ -178,14 +178,14 @@ class CounterfactualReMASTER(ReMASTER):
             copy.deepcopy(self.policy.state_dict()),
             copy.deepcopy(self.policy.critic_optimizer.state_dict()),
             copy.deepcopy(self.policy.actor_optimizer.state_dict()),
-            None if self.target_policy is None else copy.deepcopy(self.target_policy.state_dict()),
         )
+        saved_target = None if self.target_policy is None else copy.deepcopy(self.target_policy.state_dict())
         stats = super().gradient_step(data)
         self.policy.load_state_dict(saved[0])
         self.policy.critic_optimizer.load_state_dict(saved[1])
         self.policy.actor_optimizer.load_state_dict(saved[2])
-        if self.target_policy is not None:
-            self.target_policy.load_state_dict(saved[3])
+        if self.target_policy is not None and saved_target is not None:
+            self.target_policy.load_state_dict(saved_target)
         return stats
 
     def _on_gradient_step(
@@ -406,7 +406,9 @@ def main(argv: list[str] | None = None) -> None:
         args.branches["skip"] = {"skip": tuple(args.skip)}
     protocol = make_protocol(episodes=[args.episodes], sequences=[args.sequence], decay_episodes=[args.decay_episodes])
     overrides = dict(args.overrides)
-    common = dict(protocol=protocol, overrides=overrides, torch_threads=1, model_class=CounterfactualReMASTER)
+    common: dict[str, Any] = dict(
+        protocol=protocol, overrides=overrides, torch_threads=1, model_class=CounterfactualReMASTER
+    )
     parent: list[CounterfactualReMASTER] = []
 
     def configure_parent(event: str, model: ReMASTER, phase: Phase) -> None:
@@ -415,6 +417,7 @@ def main(argv: list[str] | None = None) -> None:
             model.configure_branch(args.out / "main")
             parent[:] = [model]
         elif event == "phase_end":
+            assert isinstance(model, CounterfactualReMASTER)
             model.flush_diagnostics()
 
     # 1. the rerun up to the fork, which leaves a checkpoint there
