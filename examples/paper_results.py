@@ -27,11 +27,13 @@ What is computed (the choices are explained in the generated page):
 - training diagnostics from the runs' TensorBoard logs: actor and critic losses and the importance
   ratios, per phase and over each run;
 - clamping the high (and low) level of one ReMASTER agent after phase 3 (the paper's Figure 5);
-- phase 1 on today's code (``--current-code``, default ``results/defaults_fused``): each seed at the
-  defaults made after the fused update, which changed seeded runs, against the page's phase-1 runs::
+- ReMASTER on today's code (``--current-code``, default ``results/defaults_fused``): each seed at the
+  defaults made after the fused update, which changed seeded runs, against the page's runs; phase 1 by::
 
     python -m remaster_lab.experiments sweep --variants remaster --seeds 0-5 --workers 1 \
         --out results/defaults_fused --episodes 12000 --sequences RGB --decay-episodes 3000
+
+  then extended through the relearning phases (and resumed) by the same without the phase flags.
 """
 
 from __future__ import annotations
@@ -63,6 +65,10 @@ REPO = Path(__file__).resolve().parents[1]
 CURRENT_CODE_COMMAND = (
     "python -m remaster_lab.experiments sweep --variants remaster --seeds 0-5 --workers 1 "
     "--out {out} --episodes 12000 --sequences RGB --decay-episodes 3000"
+)
+#: The command that extends them through the paper's relearning protocol (the same without the phase flags).
+CURRENT_CODE_RELEARN_COMMAND = (
+    "python -m remaster_lab.experiments sweep --variants remaster --seeds 0-5 --workers 1 --out {out}"
 )
 
 
@@ -156,7 +162,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if current.exists():
         checked = [run for run in load_runs(current) if run.variant == "remaster" and not run.config().get("overrides")]
         command = CURRENT_CODE_COMMAND.format(out=shown(current))
-        text += "\n".join(current_code_lines(checked, runs, shown(current), command))
+        extended = any(len(run.protocol) > 1 for run in checked)
+        relearn = CURRENT_CODE_RELEARN_COMMAND.format(out=shown(current)) if extended else None
+        text += "\n".join(current_code_lines(checked, runs, shown(current), command, relearn_command=relearn))
     # The reliability study, with the diagnostics of the rerun of seed 4's collapse
     if not args.skip_reliability:
         study = Path(args.reliability)

@@ -257,7 +257,8 @@ def test_the_check_of_phase_1_on_todays_code(tmp_path):
     (tmp_path / "seed_2" / "episodes.csv.abandoned-1798182107").write_text(header + first + second)
     reference = [make_run(np.r_[np.zeros(11000), np.full(1000, value)], seed=s) for s, value in ((0, 1), (1, 0))]
     text = "\n".join(current_code_lines(runs, reference, "results/check", "the command"))
-    assert "`results/check` (made and resumed by `the command`)" in text
+    assert "`results/check` (made by `the command`, which resumes them)" in text
+    assert "Relearning on today's code" not in text  # not extended
     assert "| 0 | 8f9a876 | True | 12,000 | 1.000 | none |" in text
     assert "| 1 | 8f9a876 | True | 12,000 | 1.000 | at episode 4,075 |" in text
     assert "| 2 | 8f9a876+dirty | False | 500 | running | none |" in text  # a dirty tree stays marked
@@ -270,3 +271,41 @@ def test_the_check_of_phase_1_on_todays_code(tmp_path):
     all_finished = "\n".join(current_code_lines(runs[:2], reference, "results/check", "the command"))
     assert "1 of 2 finished seeds reach 0.95 with no collapse; final success" in all_finished
     assert "No run has an abandoned attempt" in all_finished and "Abandoned attempts:" not in all_finished
+
+
+def test_the_check_of_relearning_on_todays_code(tmp_path):
+    """Extended runs: per seed each later phase's episodes, final success, collapses and early success
+    (or running / not started); per phase the finished seeds against the page's runs and against their
+    own phase 1."""
+    phase_1 = np.r_[np.zeros(3000), np.ones(9000)]  # early success 0 in phase 1
+    runs = []
+    for seed, phases, finished in (
+        (0, {1: phase_1, 2: np.r_[np.ones(1000), np.zeros(200), np.ones(1800)], 3: np.ones(3000)}, {1, 2, 3}),
+        (1, {1: phase_1, 2: np.r_[np.zeros(1500), np.ones(1500)], 3: np.ones(3000)}, {1, 2, 3}),
+        (2, {1: phase_1, 2: np.ones(500)}, {1}),  # in phase 2
+    ):
+        run_dir = tmp_path / f"seed_{seed}"
+        run_dir.mkdir()
+        sessions = [{"git_commit": "8f9a876", "fused_update": True}]
+        (run_dir / "config.json").write_text(json.dumps({"sessions": sessions}))
+        runs.append(RunData("remaster", seed, run_dir, PAPER_PROTOCOL, phases, frozenset(finished), {}))
+    reference = [
+        RunData("remaster", s, Path("/nonexistent"), PAPER_PROTOCOL, {1: np.ones(12000), 2: np.full(3000, v),
+                3: np.full(3000, v)}, frozenset({1, 2, 3}), {})
+        for s, v in ((0, 1), (1, 0))
+    ]
+    text = "\n".join(current_code_lines(runs, reference, "results/check", "phase 1's", relearn_command="extend"))
+    assert "(made by `phase 1's`, then extended by the command below)" in text
+    assert "extended by `extend` (which also resumes them)" in text
+    assert "| 0 | 0.000 | 3,000 | 1.000 | at episode 1,075 | 0.933 | 3,000 | 1.000 | none | 1.000 |" in text
+    assert "| 1 | 0.000 | 3,000 | 1.000 | none | 0.500 | 3,000 | 1.000 | none | 1.000 |" in text
+    assert "| 2 | 0.000 | 500 | running | none | - | 0 | - | - | - |" in text  # phase 3 not started
+    p = rank_test([1.0, 1.0], [1.0, 0.0])
+    early = paired_test([14 / 15, 0.5], [0.0, 0.0])
+    assert (
+        "Phase 2: final success 1.000 ± 0.000 (n=2), against 0.500 ± 0.500 (n=2) for the runs above "
+        f"(exact Mann-Whitney p = {p:.2g}); success over its first 3,000 episodes 0.717 ± 0.217 (n=2) "
+        f"against phase 1's 0.000 ± 0.000 (n=2) (same seeds, paired t-test p = {early:.2g})."
+    ) in text
+    # phase 3's early success is the same on both seeds: no spread to test
+    assert "against phase 1's 0.000 ± 0.000 (n=2) (same seeds)." in text

@@ -25,7 +25,7 @@ from remaster_lab.reporting.analyses import ClampReport
 from remaster_lab.reporting.claims import claims_rows
 from remaster_lab.reporting.metrics import DIAGNOSTIC_TAIL, EARLY_EPISODES, LEARNED_AT, REPORTED_VARIANTS
 from remaster_lab.reporting.runs import RunData, settings_changes
-from remaster_lab.reporting.statistics import SIGNIFICANCE, mean_sem, rank_test
+from remaster_lab.reporting.statistics import SIGNIFICANCE, mean_sem, paired_test, rank_test
 from remaster_lab.reporting.tables import format_mean_sem, format_number, label, markdown_table, relative
 from sb3_remaster import ReMASTER
 
@@ -387,20 +387,23 @@ def build_page(
 
 def current_code_lines(
     runs: Sequence[RunData], reference: Sequence[RunData], results: str, command: str,
-    target: float = TARGET_SUCCESS,
+    target: float = TARGET_SUCCESS, relearn_command: str | None = None,
 ) -> list[str]:
     """
-    The page's check of phase 1 on today's code: every seed of ``runs`` (ReMASTER at the defaults, made
-    after a change that gives seeded runs another noise stream, such as the fused update) with its
-    commits, whether its update was fused, its final success and collapses, and an exact Mann-Whitney
-    test of the finished seeds' final success against ``reference``'s (the page's phase-1 runs); then
+    The page's check of today's code: every seed of ``runs`` (ReMASTER at the defaults, made after a
+    change that gives seeded runs another noise stream, such as the fused update) with its commits,
+    whether its update was fused, its phase-1 final success and collapses, and an exact Mann-Whitney
+    test of the finished seeds' final success against ``reference``'s (the page's runs); where the
+    runs went on through the relearning phases, the same for those (:func:`_relearning_lines`); then
     their abandoned attempts.
 
-    :param runs: The runs of the check (one variant, phase 1).
-    :param reference: The page's runs; their ReMASTER seeds that finished phase 1 are the reference.
+    :param runs: The runs of the check (one variant).
+    :param reference: The page's runs; their ReMASTER seeds that finished a phase are the reference.
     :param results: The check's runs folder as the page names it.
-    :param command: The command that made (and resumes) the check's runs.
+    :param command: The command that made the check's phase-1 runs.
     :param target: The final success a seed must reach without a collapse (the paper's 0.95).
+    :param relearn_command: The command that extends them through the relearning phases (and
+        resumes them); ``None`` where they were not extended.
     """
     def sessions(run: RunData) -> list[dict[str, Any]]:
         return (RunDir(run.run_dir).read_config() or {}).get("sessions", [])
@@ -415,8 +418,9 @@ def current_code_lines(
         f"The runs above {above}. The fused update, the default since 2026-12-23, is "
         "the same update (equal to float32 rounding with the noise given, `tests/test_fused_update.py`), "
         "but draws the neuronal noise from its own generator, so a seeded run on it is another sample, "
-        f"not the same run. Phase 1 at today's defaults on it, from `{results}` (made and resumed by "
-        f"`{command}`):\n",
+        f"not the same run. Phase 1 at today's defaults on it, from `{results}` (made by `{command}`"
+        + (", then extended by the command below" if relearn_command is not None else ", which resumes them")
+        + "):\n",
     ]
     rows, finals, passed = [], [], 0
     for run in sorted(runs, key=lambda r: r.seed):
@@ -460,4 +464,67 @@ def current_code_lines(
             f"(exact Mann-Whitney p = {p:.2g})"
         )
     lines.append(summary + ".\n")
+    if relearn_command is not None:
+        lines += _relearning_lines(runs, reference, relearn_command)
     return lines + _abandoned_lines(runs)
+
+
+def _relearning_lines(runs: Sequence[RunData], reference: Sequence[RunData], command: str) -> list[str]:
+    """
+    :func:`current_code_lines`' relearning phases: per seed, each later phase's episodes, final
+    success, collapses and success over its first ``EARLY_EPISODES`` episodes; per phase, the finished
+    seeds' final success against ``reference``'s ReMASTER seeds (exact Mann-Whitney), and their early
+    success against their own phase 1's (paired t-test, the page's test of relearning faster).
+    """
+    phases = sorted({phase.index for run in runs for phase in run.protocol} - {1})
+    lines = [
+        "\n### Relearning on today's code\n",
+        f"The same seeds through the relearning phases, extended by `{command}` (which also resumes them): each "
+        "later phase starts from the model of the phase before with an emptied buffer, and the generators "
+        f"of the extension are new. Per phase: its episodes, final success (last 1,000), collapses and "
+        f"success over its first {EARLY_EPISODES:,} episodes (phase 1's beside):\n",
+    ]
+    rows = []
+    for run in sorted(runs, key=lambda r: r.seed):
+        row: list[Any] = [run.seed, _early_text(run, 1)]
+        for phase in phases:
+            success = run.success.get(phase, np.array([]))
+            finished = run.complete(phase)
+            collapses = ", ".join(f"at episode {c.end:,}" for c in find_collapses(success)) or "none"
+            row += [
+                f"{len(success):,}",
+                f"{run.final_success(phase):.3f}" if finished else ("running" if len(success) else "-"),
+                collapses if len(success) else "-",
+                _early_text(run, phase),
+            ]
+        rows.append(row)
+    header = ["seed", f"phase 1, first {EARLY_EPISODES:,}"]
+    for phase in phases:
+        header += [f"phase {phase} episodes", "success last 1,000", "collapses", f"first {EARLY_EPISODES:,}"]
+    lines.append(markdown_table(header, rows))
+    for phase in phases:
+        done = [run for run in runs if run.complete(phase)]
+        if not done:
+            lines.append(f"\nPhase {phase}: no seed has finished it yet.")
+            continue
+        finals = [run.final_success(phase) for run in done]
+        reference_finals = [r.final_success(phase) for r in reference if r.variant == "remaster" and r.complete(phase)]
+        text = f"\nPhase {phase}: final success {_fmt(*mean_sem(finals))}"
+        p = rank_test(finals, reference_finals)
+        if p is not None:
+            text += f", against {_fmt(*mean_sem(reference_finals))} for the runs above (exact Mann-Whitney p = {p:.2g})"
+        early = [float(np.mean(run.success[phase][:EARLY_EPISODES])) for run in done]
+        scratch = [float(np.mean(run.success[1][:EARLY_EPISODES])) for run in done]
+        text += (
+            f"; success over its first {EARLY_EPISODES:,} episodes {_fmt(*mean_sem(early))} against phase 1's "
+            f"{_fmt(*mean_sem(scratch))} (same seeds"
+        )
+        p = paired_test(early, scratch)
+        lines.append(text + (f", paired t-test p = {p:.2g})." if p is not None else ")."))
+    return lines + [""]
+
+
+def _early_text(run: RunData, phase: int) -> str:
+    """The success over the phase's first ``EARLY_EPISODES`` episodes, once it has logged them."""
+    success = run.success.get(phase, np.array([]))
+    return f"{np.mean(success[:EARLY_EPISODES]):.3f}" if len(success) >= EARLY_EPISODES else "-"
