@@ -61,7 +61,7 @@ from remaster_lab.reporting.runs import load_runs, not_paper_settings
 from remaster_lab.reporting.tables import write_csv
 
 REPO = Path(__file__).resolve().parents[1]
-#: The command of the phase-1 runs on today's code (``--current-code``'s default folder).
+#: The command that made the runs on today's code (``--current-code``'s default folder): phase 1.
 CURRENT_CODE_COMMAND = (
     "python -m remaster_lab.experiments sweep --variants remaster --seeds 0-5 --workers 1 "
     "--out {out} --episodes 12000 --sequences RGB --decay-episodes 3000"
@@ -103,7 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="the runs of the study's baseline arm (the paper's settings)")
     parser.add_argument(
         "--current-code", default=str(REPO / "results" / "defaults_fused"),
-        help="phase-1 runs at the defaults on today's code (the fused update), checked against --results' "
+        help="ReMASTER runs at the defaults on today's code (the fused update), phase 1 and any relearning "
+             "phases they were extended through, checked against --results' "
              "(skipped if missing)",
     )
     parser.add_argument("--skip-reliability", action="store_true",

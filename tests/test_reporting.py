@@ -3,18 +3,21 @@ text, tables, CSV files, the claims and the page's metrics."""
 
 import csv
 import dataclasses
+import itertools
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.stats import mannwhitneyu
 from test_experiments import TINY, TINY_PROTOCOL
 
 from remaster_lab.analysis.consistency import format_mean_std
 from remaster_lab.experiments.protocol import PAPER_PROTOCOL
 from remaster_lab.experiments.run_dir import read_episode_log
 from remaster_lab.experiments.runner import run_experiment
+from remaster_lab.reporting import statistics
 from remaster_lab.reporting.claims import claims_rows, difference_verdict
 from remaster_lab.reporting.metrics import (
     DIAGNOSTIC_TAGS,
@@ -120,6 +123,26 @@ def test_rank_test_is_the_exact_two_sided_mann_whitney():
     assert rank_test([0.9, 0.95, 0.97, 0.99], [0.1, 0.2, 0.3, 0.4]) == pytest.approx(2 / 70)
     assert rank_test([0.9], [0.1, 0.2, 0.3, 0.4]) == pytest.approx(2 / 5)
     assert rank_test([], [0.5]) is None
+
+
+def test_rank_test_with_ties_is_the_exact_permutation_test(monkeypatch):
+    """Tied values (seeds at the same final success): the p-value of U's distribution over every
+    arrangement of the values into the two samples, counted here by brute force."""
+    a, b = [0.99, 0.99, 0.985, 1.0, 0.99, 0.98], [0.985, 0.99, 0.97, 0.98, 0.99, 0.96]
+    values = np.array(a + b)
+
+    def u(first):  # Mann-Whitney's U of the first sample: pairs it wins, ties counted half
+        rest = np.delete(values, first)
+        return sum((x > y) + 0.5 * (x == y) for x in values[list(first)] for y in rest)
+
+    observed = u(range(6))
+    us = np.array([u(first) for first in itertools.combinations(range(12), 6)])
+    expected = min(1.0, 2 * min(np.mean(us <= observed + 1e-9), np.mean(us >= observed - 1e-9)))
+    assert rank_test(a, b) == pytest.approx(expected)
+    assert rank_test(a, b) != pytest.approx(mannwhitneyu(a, b, method="exact").pvalue)  # which ignores ties
+    # beyond EXACT_ARRANGEMENTS: seeded random arrangements estimate the same p-value
+    monkeypatch.setattr(statistics, "EXACT_ARRANGEMENTS", 10)
+    assert rank_test(a, b) == pytest.approx(expected, abs=0.01)
 
 
 def test_paired_test_is_the_paired_t_test():
@@ -275,37 +298,56 @@ def test_the_check_of_phase_1_on_todays_code(tmp_path):
 
 def test_the_check_of_relearning_on_todays_code(tmp_path):
     """Extended runs: per seed each later phase's episodes, final success, collapses and early success
-    (or running / not started); per phase the finished seeds against the page's runs and against their
-    own phase 1."""
-    phase_1 = np.r_[np.zeros(3000), np.ones(9000)]  # early success 0 in phase 1
+    (or running / not started); per phase the finished seeds against the page's finished ReMASTER runs
+    and against their own phase 1, seed by seed."""
+    ones, zeros = np.ones, np.zeros
     runs = []
     for seed, phases, finished in (
-        (0, {1: phase_1, 2: np.r_[np.ones(1000), np.zeros(200), np.ones(1800)], 3: np.ones(3000)}, {1, 2, 3}),
-        (1, {1: phase_1, 2: np.r_[np.zeros(1500), np.ones(1500)], 3: np.ones(3000)}, {1, 2, 3}),
-        (2, {1: phase_1, 2: np.ones(500)}, {1}),  # in phase 2
+        # phase 2 longer than its first 3,000 episodes: its final success is the last 1,000 (0.0)
+        (0, {1: np.r_[zeros(3000), ones(9000)], 2: np.r_[ones(1000), zeros(200), ones(1800), zeros(1000)],
+             3: ones(3000)}, {1, 2, 3}),
+        (1, {1: np.r_[ones(600), zeros(2400), ones(9000)], 2: np.r_[zeros(1500), ones(1500)],
+             3: np.r_[zeros(300), ones(2700)]}, {1, 2, 3}),
+        (2, {1: np.r_[zeros(3000), ones(9000)], 2: ones(500)}, {1}),  # in phase 2
     ):
         run_dir = tmp_path / f"seed_{seed}"
         run_dir.mkdir()
         sessions = [{"git_commit": "8f9a876", "fused_update": True}]
         (run_dir / "config.json").write_text(json.dumps({"sessions": sessions}))
         runs.append(RunData("remaster", seed, run_dir, PAPER_PROTOCOL, phases, frozenset(finished), {}))
+
+    def reference_run(variant, seed, value, finished):
+        phases = {1: ones(12000), 2: np.full(3000, value), 3: np.full(3000, value)}
+        return RunData(variant, seed, Path("/nonexistent"), PAPER_PROTOCOL, phases, frozenset(finished), {})
+
     reference = [
-        RunData("remaster", s, Path("/nonexistent"), PAPER_PROTOCOL, {1: np.ones(12000), 2: np.full(3000, v),
-                3: np.full(3000, v)}, frozenset({1, 2, 3}), {})
-        for s, v in ((0, 1), (1, 0))
+        reference_run("remaster", 0, 1, {1, 2, 3}),
+        reference_run("remaster", 1, 0, {1, 2, 3}),
+        reference_run("lstm", 0, 0.5, {1, 2, 3}),  # another variant: not a reference
+        reference_run("remaster", 2, 0.5, {1}),  # in phase 2: not a reference
     ]
     text = "\n".join(current_code_lines(runs, reference, "results/check", "phase 1's", relearn_command="extend"))
     assert "(made by `phase 1's`, then extended by the command below)" in text
-    assert "extended by `extend` (which also resumes them)" in text
-    assert "| 0 | 0.000 | 3,000 | 1.000 | at episode 1,075 | 0.933 | 3,000 | 1.000 | none | 1.000 |" in text
-    assert "| 1 | 0.000 | 3,000 | 1.000 | none | 0.500 | 3,000 | 1.000 | none | 1.000 |" in text
-    assert "| 2 | 0.000 | 500 | running | none | - | 0 | - | - | - |" in text  # phase 3 not started
-    p = rank_test([1.0, 1.0], [1.0, 0.0])
-    early = paired_test([14 / 15, 0.5], [0.0, 0.0])
+    assert "\n## Relearning on today's code\n" in text and "extended by `extend` (which also resumes them)" in text
     assert (
-        "Phase 2: final success 1.000 ± 0.000 (n=2), against 0.500 ± 0.500 (n=2) for the runs above "
-        f"(exact Mann-Whitney p = {p:.2g}); success over its first 3,000 episodes 0.717 ± 0.217 (n=2) "
-        f"against phase 1's 0.000 ± 0.000 (n=2) (same seeds, paired t-test p = {early:.2g})."
+        "| 0 | 0.000 | 4,000 | 0.000 | at episode 1,075, at episode 3,075 | 0.933 | 3,000 | 1.000 | none | 1.000 |"
     ) in text
-    # phase 3's early success is the same on both seeds: no spread to test
-    assert "against phase 1's 0.000 ± 0.000 (n=2) (same seeds)." in text
+    assert "| 1 | 0.200 | 3,000 | 1.000 | none | 0.500 | 3,000 | 1.000 | none | 0.900 |" in text
+    assert "| 2 | 0.000 | 500 | running | none | - | 0 | - | - | - |" in text  # phase 3 not started
+    p = rank_test([0.0, 1.0], [1.0, 0.0])
+    early = paired_test([14 / 15, 0.5], [0.0, 0.2])  # seed by seed
+    assert (
+        "Phase 2: final success 0.500 ± 0.500 (n=2), against 0.500 ± 0.500 (n=2) for the page's ReMASTER runs "
+        f"(exact Mann-Whitney p = {p:.2g}); success over its first 3,000 episodes 0.717 ± 0.217 (n=2) "
+        f"against phase 1's 0.100 ± 0.100 (n=2) (same seeds, paired t-test p = {early:.2g})."
+    ) in text
+    p, early = rank_test([1.0, 1.0], [1.0, 0.0]), paired_test([1.0, 0.9], [0.0, 0.2])
+    assert (
+        f"Phase 3: final success 1.000 ± 0.000 (n=2), against 0.500 ± 0.500 (n=2) for the page's ReMASTER runs "
+        f"(exact Mann-Whitney p = {p:.2g}); success over its first 3,000 episodes 0.950 ± 0.050 (n=2) "
+        f"against phase 1's 0.100 ± 0.100 (n=2) (same seeds, paired t-test p = {early:.2g})."
+    ) in text
+    no_reference = "\n".join(current_code_lines(runs, reference[2:], "results/check", "p", relearn_command="e"))
+    assert "Phase 2: final success 0.500 ± 0.500 (n=2) (none of the page's ReMASTER runs has finished phase 2)" in (
+        no_reference
+    )

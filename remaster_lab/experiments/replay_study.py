@@ -312,7 +312,8 @@ def page(root: Path) -> str:
         "",
         f"Decided seeds per arm, against `{BASELINE}` (two-sided Fisher's exact test on the collapse counts and on "
         f"the seeds that end phase 1 at >= {TARGET_SUCCESS:g} without a collapse, what defaults that work must do; "
-        "exact Mann-Whitney U on the final success of the finished seeds):",
+        "exact Mann-Whitney U on the final success of the finished seeds, with tied values the exact permutation "
+        "test of the rank sum):",
         "",
         f"| arm | collapsed / seeds | Fisher p | final success per seed | seeds >= {TARGET_SUCCESS:g} | Fisher p "
         "| Mann-Whitney p | age of data |",

@@ -140,8 +140,9 @@ def _claims_section(report: PaperResults) -> list[str]:
         markdown_table(["claim", "paper", "ours (mean ± S.E.M. over seeds unless noted)", "reproduced"],
                        claims_rows(report.runs, report.speed, report.consistency_table, report.consistency_per_agent)),
         "\nA claimed difference is \"yes\" only where it goes the paper's way and its two-sided test gives "
-        f"p < {SIGNIFICANCE}: an exact Mann-Whitney U test between variants (independent seeds; against each "
-        "rival, p in the order named), a paired t-test between phases of the same seeds and between the "
+        f"p < {SIGNIFICANCE}: an exact Mann-Whitney U test between variants (independent seeds; with tied "
+        "values, the exact permutation test of the rank sum; against each rival, p in the order named), a "
+        "paired t-test between phases of the same seeds and between the "
         "levels of the same agents. \"not shown\": it goes the paper's way, but untested (one seed) or "
         "with a larger p. The 0.95 threshold is the "
         "paper's claim of a mean, not a difference, and is not tested. The relearning "
@@ -478,11 +479,12 @@ def _relearning_lines(runs: Sequence[RunData], reference: Sequence[RunData], com
     """
     phases = sorted({phase.index for run in runs for phase in run.protocol} - {1})
     lines = [
-        "\n### Relearning on today's code\n",
-        f"The same seeds through the relearning phases, extended by `{command}` (which also resumes them): each "
-        "later phase starts from the model of the phase before with an emptied buffer, and the generators "
-        f"of the extension are new. Per phase: its episodes, final success (last 1,000), collapses and "
-        f"success over its first {EARLY_EPISODES:,} episodes (phase 1's beside):\n",
+        "\n## Relearning on today's code\n",
+        f"The seeds above through the relearning phases, extended by `{command}` (which also resumes them): "
+        "each later phase starts from the model of the phase before with an emptied buffer, as in a run of "
+        "all phases at once, but its random streams come from fresh seeds, so a seeded run of all phases "
+        "made in one go would be another sample. Per phase: its episodes, final success (last 1,000), "
+        f"collapses and success over its first {EARLY_EPISODES:,} episodes (phase 1's beside):\n",
     ]
     rows = []
     for run in sorted(runs, key=lambda r: r.seed):
@@ -511,8 +513,12 @@ def _relearning_lines(runs: Sequence[RunData], reference: Sequence[RunData], com
         reference_finals = [r.final_success(phase) for r in reference if r.variant == "remaster" and r.complete(phase)]
         text = f"\nPhase {phase}: final success {_fmt(*mean_sem(finals))}"
         p = rank_test(finals, reference_finals)
-        if p is not None:
-            text += f", against {_fmt(*mean_sem(reference_finals))} for the runs above (exact Mann-Whitney p = {p:.2g})"
+        text += (
+            f", against {_fmt(*mean_sem(reference_finals))} for the page's ReMASTER runs "
+            f"(exact Mann-Whitney p = {p:.2g})"
+            if p is not None
+            else f" (none of the page's ReMASTER runs has finished phase {phase})"
+        )
         early = [float(np.mean(run.success[phase][:EARLY_EPISODES])) for run in done]
         scratch = [float(np.mean(run.success[1][:EARLY_EPISODES])) for run in done]
         text += (
@@ -525,6 +531,8 @@ def _relearning_lines(runs: Sequence[RunData], reference: Sequence[RunData], com
 
 
 def _early_text(run: RunData, phase: int) -> str:
-    """The success over the phase's first ``EARLY_EPISODES`` episodes, once it has logged them."""
+    """The success over the phase's first ``EARLY_EPISODES`` episodes, once it has logged them (or all
+    of a shorter phase, once finished)."""
     success = run.success.get(phase, np.array([]))
-    return f"{np.mean(success[:EARLY_EPISODES]):.3f}" if len(success) >= EARLY_EPISODES else "-"
+    logged = len(success) >= EARLY_EPISODES or (run.complete(phase) and len(success))
+    return f"{np.mean(success[:EARLY_EPISODES]):.3f}" if logged else "-"

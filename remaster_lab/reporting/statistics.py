@@ -1,16 +1,18 @@
 """
 The statistics every report of the lab uses: the paper's final success rate (the last 1,000
 episodes of a phase), mean and S.E.M. over seeds, a trailing moving average, and the two tests
-behind the claims (an exact Mann-Whitney U test between variants, a paired t-test within seeds).
+behind the claims (an exact Mann-Whitney U test between variants, exact under ties too, a paired t-test
+within seeds).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
-from scipy.stats import mannwhitneyu, ttest_rel
+from scipy.stats import mannwhitneyu, rankdata, ttest_rel
 
 #: Episodes at the end of a phase over which its final success rate is taken (the paper's).
 FINAL_EPISODES = 1000
@@ -51,13 +53,37 @@ def mean_sem(values: Iterable[float]) -> tuple[float, float, int]:
 SIGNIFICANCE = 0.05
 
 
+#: Arrangements of two tied samples up to which :func:`rank_test` enumerates them all (C(12, 6) = 924
+#: for 6 seeds a side, C(20, 10) = 184,756 for 10; C(40, 20) ~ 1.4e11 for the paper's 20).
+EXACT_ARRANGEMENTS = 200_000
+#: Seeded random arrangements beyond that (a Monte Carlo estimate of the same p-value).
+RESAMPLES = 100_000
+
+
 def rank_test(a: Sequence[float], b: Sequence[float]) -> float | None:
-    """Two-sided exact Mann-Whitney U test of two independent samples (e.g. one value per seed of
-    two variants; scipy); ``None`` without a value on either side. With 4 seeds a side its p can go
-    down to 0.029, with 6 to 0.0022."""
+    """
+    Two-sided exact Mann-Whitney U test of two independent samples (e.g. one value per seed of two
+    variants; scipy); ``None`` without a value on either side. With 4 seeds a side its p can go down to
+    0.029, with 6 to 0.0022.
+
+    With ties (seeds that end at the same success, common at 1,000 episodes' resolution), scipy's exact
+    distribution of U, which assumes none, gives a wrong p-value; the test is then the permutation
+    distribution of the rank sum given the ties (mid-ranks), over every arrangement of the values into
+    the two samples (up to ``EXACT_ARRANGEMENTS``; beyond, ``RESAMPLES`` seeded random ones).
+    """
     if not len(a) or not len(b):
         return None
-    return float(mannwhitneyu(a, b, alternative="two-sided", method="exact").pvalue)
+    values = np.concatenate([np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)])
+    if len(np.unique(values)) == len(values):
+        return float(mannwhitneyu(a, b, alternative="two-sided", method="exact").pvalue)
+    ranks, n_a = rankdata(values), len(a)
+    if math.comb(len(values), n_a) <= EXACT_ARRANGEMENTS:
+        firsts = np.array(list(itertools.combinations(range(len(values)), n_a)))
+    else:
+        rng = np.random.default_rng(0)
+        firsts = np.array([rng.permutation(len(values))[:n_a] for _ in range(RESAMPLES)])
+    sums, observed = ranks[firsts].sum(axis=1), ranks[:n_a].sum()  # mid-ranks: sums are exact halves
+    return float(min(1.0, 2 * min(np.mean(sums <= observed), np.mean(sums >= observed))))
 
 
 def paired_test(a: Sequence[float], b: Sequence[float]) -> float | None:
