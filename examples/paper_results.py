@@ -10,7 +10,7 @@ ReMASTER's defaults, ``docs/results.md``, from the runs at the authors' replay::
 and the page of the port's replay (the defaults before 2026-12-22), with the reliability study::
 
     python examples/paper_results.py --results results/protocol --allow-overrides --out docs/results_port_replay \
-        --doc docs/results_port_replay.md --discussion docs/results_port_replay_discussion.md
+        --doc docs/results_port_replay.md --discussion docs/results_port_replay_discussion.md --skip-current-code
 
 The runs themselves come from the project's resumable sweep (about 1.5 h per agent and core)::
 
@@ -107,6 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
              "phases they were extended through, checked against --results' "
              "(skipped if missing)",
     )
+    parser.add_argument("--skip-current-code", action="store_true",
+                        help="no check of today's code (e.g. for a page of runs at other settings than the defaults)")
     parser.add_argument("--skip-reliability", action="store_true",
                         help="no reliability section (e.g. for a page of another folder's runs)")
     parser.add_argument(
@@ -160,7 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     text = build_page(page, git_commit(REPO))
     current = Path(args.current_code)
-    if current.exists():
+    if current.exists() and not args.skip_current_code:
         checked = [run for run in load_runs(current) if run.variant == "remaster" and not run.config().get("overrides")]
         command = CURRENT_CODE_COMMAND.format(out=shown(current))
         extended = any(len(run.protocol) > 1 for run in checked)
