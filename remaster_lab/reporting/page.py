@@ -23,7 +23,7 @@ from remaster_lab.experiments.replay_study import run_commits
 from remaster_lab.experiments.run_dir import LOG_INTERVAL_EPISODES, AbandonedAttempt, RunDir
 from remaster_lab.reporting.analyses import ClampReport
 from remaster_lab.reporting.claims import claims_rows
-from remaster_lab.reporting.metrics import DIAGNOSTIC_TAIL, EARLY_EPISODES, LEARNED_AT, REPORTED_VARIANTS
+from remaster_lab.reporting.metrics import DIAGNOSTIC_TAIL, EARLY_EPISODES, LEARNED_AT, REPORTED_VARIANTS, phase_finals
 from remaster_lab.reporting.runs import RunData, settings_changes
 from remaster_lab.reporting.statistics import SIGNIFICANCE, mean_sem, paired_test, rank_test
 from remaster_lab.reporting.tables import format_mean_sem, format_number, label, markdown_table, relative
@@ -448,7 +448,7 @@ def current_code_lines(
             ["seed", "commit", "fused update", "episodes", "success last 1,000", "collapses"], rows
         )
     )
-    reference_finals = [r.final_success(1) for r in reference if r.variant == "remaster" and r.complete(1)]
+    reference_finals = phase_finals(reference, "remaster", 1)
     running = f" ({len(rows) - len(finals)} still running)" if len(rows) > len(finals) else ""
     summary = (
         f"\n{passed} of {len(finals)} finished seed{'s' if len(finals) != 1 else ''} reach {target:g} with no "
@@ -510,7 +510,7 @@ def _relearning_lines(runs: Sequence[RunData], reference: Sequence[RunData], com
             lines.append(f"\nPhase {phase}: no seed has finished it yet.")
             continue
         finals = [run.final_success(phase) for run in done]
-        reference_finals = [r.final_success(phase) for r in reference if r.variant == "remaster" and r.complete(phase)]
+        reference_finals = phase_finals(reference, "remaster", phase)
         text = f"\nPhase {phase}: final success {_fmt(*mean_sem(finals))}"
         p = rank_test(finals, reference_finals)
         text += (
