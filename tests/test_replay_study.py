@@ -98,3 +98,21 @@ def test_the_arm_table_tests_collapses_and_the_seeds_at_the_target_against_the_b
     assert original["at_target_fisher_p"] == pytest.approx(replay_study.fisher_exact(6, 0, 1, 5))
     assert original["at_target_fisher_p"] < 0.05 < original["fisher_p"]
     assert original["mann_whitney_p"] == pytest.approx(rank_test([0.99] * 6, [0.9, 0.9, 0.9, 0.96]))
+    # against the authors' replay: the seeds at the target, and whether every study seed gets there
+    assert original["at_target_vs_authors_p"] is None and original["every_seed_at_target"] == "yes"
+    assert base["at_target_vs_authors_p"] == pytest.approx(replay_study.fisher_exact(1, 5, 6, 0))
+    assert base["every_seed_at_target"] == "no"
+    assert fresh["at_target_vs_authors_p"] == pytest.approx(replay_study.fisher_exact(0, 1, 6, 0))
+    assert fresh["every_seed_at_target"] == "no"  # decided by its first seed off the target
+
+
+def test_an_arm_is_open_until_every_study_seed_reached_the_target():
+    rows = [
+        {"arm": "pass_b_stored", "seed": s, "final_success": "0.9700", "collapses": 0, "data_age_episodes": ""}
+        for s in range(replay_study.STUDY_SEEDS - 1)
+    ]
+    (open_arm,) = replay_study.arm_rows(rows)
+    assert open_arm["every_seed_at_target"] is None and open_arm["at_target_vs_authors_p"] is None
+    rows.append(dict(rows[0], seed=replay_study.STUDY_SEEDS - 1))
+    (closed,) = replay_study.arm_rows(rows)
+    assert closed["every_seed_at_target"] == "yes"

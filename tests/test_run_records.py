@@ -67,6 +67,8 @@ def test_a_restart_from_an_earlier_point_keeps_the_rows_it_cuts(tmp_path, uninte
     (abandoned,) = run_dir.abandoned_logs()
     assert abandoned.read_text() == log + "".join(extra)  # the attempt as it was, whole
     assert _rows(second.run_dir) == _rows(uninterrupted.run_dir)  # and the run is the uninterrupted one
+    for path in (run_dir.episodes_path, uninterrupted.run_dir / "episodes.csv"):  # one line end, kept rows or new
+        assert b"\r" not in path.read_bytes()
     sessions = run_dir.read_config()["sessions"]
     assert [s["from_episode"] for s in sessions] == [0, first.episodes]
     # and the results page lists the attempt with what it cut

@@ -50,6 +50,11 @@ DEFAULT_ROOT = "results/replay_study"
 DEFAULT_PAGE = "docs/replay_study.md"
 #: The arm the others are tested against
 BASELINE = "port_replay"
+#: The full authors' replay: a smaller change becomes the default only if it does as well, i.e. ends
+#: phase 1 at the target without a collapse on every one of ``STUDY_SEEDS``
+AUTHORS_ARM = "original_replay"
+#: The seeds every arm runs (the study's command: ``--seeds 0-5``)
+STUDY_SEEDS = 6
 
 #: The port's replay: capacity counts real transitions, every row sampleable, pass B's first step
 #: recomputed with the current weights
@@ -219,8 +224,10 @@ def decided(row: Mapping[str, Any]) -> bool:
 
 def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Per arm with decided seeds: collapses and the seeds that end at >= 0.95 without one, each with
-    Fisher's exact test against the baseline, final success of the finished seeds (exact Mann-Whitney
-    against the baseline) and the mean age of data."""
+    Fisher's exact test against the baseline (the seeds at the target against the authors' replay
+    too), final success of the finished seeds (exact Mann-Whitney against the baseline), the mean age
+    of data, and whether the arm ends every study seed at the target: ``"no"`` from its first seed
+    that does not, ``"yes"`` once all ``STUDY_SEEDS`` do, ``None`` until then."""
     by_arm: dict[str, list[Mapping[str, Any]]] = {}
     for row in rows:
         if decided(row):
@@ -241,6 +248,7 @@ def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
     base_collapsed, base_n = counts(BASELINE)
     base_reached = at_target(BASELINE)
+    authors_reached, authors_n = at_target(AUTHORS_ARM), counts(AUTHORS_ARM)[1]
     table = []
     for arm in ARMS:
         if arm not in by_arm:
@@ -248,12 +256,15 @@ def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         collapsed, n = counts(arm)
         values = finals(arm)
         ages = [float(row["data_age_episodes"]) for row in by_arm[arm] if row["data_age_episodes"] != ""]
-        fisher = target_fisher = rank = None
+        fisher = target_fisher = rank = authors_fisher = None
         reached = at_target(arm)
         if arm != BASELINE and base_n:
             fisher = fisher_exact(collapsed, n - collapsed, base_collapsed, base_n - base_collapsed)
             target_fisher = fisher_exact(reached, n - reached, base_reached, base_n - base_reached)
             rank = rank_test(values, finals(BASELINE))
+        if arm != AUTHORS_ARM and authors_n:
+            authors_fisher = fisher_exact(reached, n - reached, authors_reached, authors_n - authors_reached)
+        every_seed = "no" if reached < n else ("yes" if n >= STUDY_SEEDS else None)
         table.append(
             {
                 "arm": arm,
@@ -263,6 +274,8 @@ def arm_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "finals": values,
                 "at_target": reached,
                 "at_target_fisher_p": target_fisher,
+                "at_target_vs_authors_p": authors_fisher,
+                "every_seed_at_target": every_seed,
                 "mann_whitney_p": rank,
                 "data_age": float(np.mean(ages)) if ages else None,
             }
@@ -313,11 +326,14 @@ def page(root: Path) -> str:
         f"Decided seeds per arm, against `{BASELINE}` (two-sided Fisher's exact test on the collapse counts and on "
         f"the seeds that end phase 1 at >= {TARGET_SUCCESS:g} without a collapse, what defaults that work must do; "
         "exact Mann-Whitney U on the final success of the finished seeds, with tied values the exact permutation "
-        "test of the rank sum):",
+        f"test of the rank sum). The seeds at the target are tested against `{AUTHORS_ARM}` too, and `every seed` "
+        f"says whether the arm ends all {STUDY_SEEDS} seeds at the target without a collapse, as the authors' "
+        "replay does: a smaller change than the authors' replay would be the default only if it does ('no' from "
+        "its first seed that does not, '-' while seeds are open):",
         "",
         f"| arm | collapsed / seeds | Fisher p | final success per seed | seeds >= {TARGET_SUCCESS:g} | Fisher p "
-        "| Mann-Whitney p | age of data |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| Fisher p vs `{AUTHORS_ARM}` | every seed | Mann-Whitney p | age of data |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for entry in arm_rows(rows):
         finals = ", ".join(f"{value:.3f}" for value in entry["finals"]) or "-"
@@ -329,6 +345,7 @@ def page(root: Path) -> str:
         lines.append(
             f"| `{entry['arm']}` | {entry['collapsed']} / {entry['n']} | {p(entry['fisher_p'])} | {finals} | "
             f"{entry['at_target']} / {entry['n']} | {p(entry['at_target_fisher_p'])} | "
+            f"{p(entry['at_target_vs_authors_p'])} | {entry['every_seed_at_target'] or '-'} | "
             f"{p(entry['mann_whitney_p'])} | {age} |"
         )
     commits = sorted({commit for row in rows for commit in row["commit"].split()} - {"counted"})

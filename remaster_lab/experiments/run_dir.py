@@ -198,7 +198,8 @@ class EpisodeLog:
             os.replace(tmp, path)
         self.rows = keep_rows
         self._file = open(path, "a", newline="")
-        self._writer = csv.writer(self._file)
+        # "\n" as the header and the kept rows have (csv's default "\r\n" gave a log of mixed line ends)
+        self._writer = csv.writer(self._file, lineterminator="\n")
 
     def append(self, row: Mapping[str, Any]) -> None:
         self._writer.writerow([row[column] for column in CSV_COLUMNS])
