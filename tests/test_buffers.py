@@ -488,6 +488,21 @@ def test_buffer_smaller_than_one_window(n_envs):
     SequenceReplayBuffer(L * n_envs, OBS_SPACE, ACT_SPACE, STATE_SIZES, sequence_length=L, n_envs=n_envs)
 
 
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_a_buffer_that_holds_back_every_row_is_refused(n_envs):
+    # unsampled_newest rows per env are never sampled: with as many rows, training would never start
+    with pytest.raises(ValueError, match=r"unsampled_newest \(100.*below the rows per env"):
+        SequenceReplayBuffer(
+            100 * n_envs, OBS_SPACE, ACT_SPACE, STATE_SIZES, sequence_length=L, n_envs=n_envs, unsampled_newest=100
+        )
+    with pytest.raises(ValueError, match=r"unsampled_newest \(105, None gives"):  # the default: 100 + L
+        SequenceReplayBuffer(100, OBS_SPACE, ACT_SPACE, STATE_SIZES, sequence_length=L, max_episode_steps=100)
+    buffer = SequenceReplayBuffer(
+        101 * n_envs, OBS_SPACE, ACT_SPACE, STATE_SIZES, sequence_length=L, n_envs=n_envs, unsampled_newest=100
+    )
+    assert buffer.unsampled_newest == 100  # one row beyond them is enough
+
+
 def test_optimize_memory_usage_refused():
     with pytest.raises(ValueError, match="optimize_memory_usage"):
         SequenceReplayBuffer(

@@ -530,6 +530,16 @@ def test_bad_constructor_arguments(kwargs, match):
         SequentialTargetsEnv(**kwargs)
 
 
+def test_targets_far_apart_are_placed_even_where_red_leaves_no_room():
+    # At d > area / sqrt(2), a red near the centre leaves no room for green: the placement starts over
+    env = SequentialTargetsEnv(target_area=4.0, min_target_distance=3.9)
+    for seed in range(5):
+        _, info = env.reset(seed=seed)
+        points = np.array(list(info["target_positions"].values()))
+        distances = np.linalg.norm(points[:, None] - points[None], axis=-1)[np.triu_indices(3, 1)]
+        assert np.all(distances > 3.9)
+
+
 # ---------------------------------------------------------------- property-based
 
 coordinate = st.floats(0.0, 15.0, allow_nan=False)

@@ -288,11 +288,30 @@ def test_max_grad_norm_clips_each_loss_gradient(max_grad_norm):
         (dict(target_tau=0.0), "target_tau"),
         (dict(target_tau=1.5), "target_tau"),
         (dict(gamma=(0.9,)), "gamma"),
+        (dict(critic_loss_scale=-1.5), "critic_loss_scale must be a finite number >= 0"),
+        (dict(actor_loss_scale=math.nan), "actor_loss_scale must be a finite number >= 0"),
+        (dict(gradient_steps=-7), "gradient_steps must be an integer >= 0, or -1"),
+        (dict(gradient_steps=2.5), "gradient_steps must be an integer >= 0, or -1"),
+        (dict(train_freq=0), "train_freq must be an integer >= 1"),
+        (dict(train_freq=(0, "step")), "train_freq must be an integer >= 1"),
+        # the default unsampled_newest holds back 128 + 25 rows: a smaller buffer would never be sampled
+        (dict(buffer_size=150), "unsampled_newest \\(153.*buffer_size // n_envs \\(150 // 1\\)"),
     ],
 )
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", **kwargs)
+
+
+def test_a_refused_restart_of_the_schedules_leaves_them_as_they_were():
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", action_noise_decay=1 / 3000)
+    for bad in (dict(action_noise_decay=-1e-3), dict(neuronal_noise_decay=1e-3, noise_schedule_unit="steps")):
+        with pytest.raises(ValueError):
+            model.restart_schedules(**bad)
+        assert (model.action_noise_decay, model.neuronal_noise_decay) == (1 / 3000, 1 / 3000)
+        assert model.noise_schedule_unit == "episode"
+    model.restart_schedules(action_noise_decay=1e-3)  # and a good restart still works after them
+    assert model.action_noise_decay == 1e-3
 
 
 def test_an_unknown_policy_name_lists_the_choices():

@@ -239,7 +239,7 @@ def test_sampler_gives_valid_remaster_arguments():
         core = params.pop("policy_kwargs")
         assert core["timescales"] == TIMESCALE_CHOICES[trial.params["timescales"]]
         model = ReMASTER(
-            "MtsrnnPolicy", "Pendulum-v1", policy_kwargs={**TINY_CORE, **core}, buffer_size=100, **params
+            "MtsrnnPolicy", "Pendulum-v1", policy_kwargs={**TINY_CORE, **core}, buffer_size=1000, **params
         )
         assert model.batch_size == params["batch_size"]
         assert tuple(model.policy.timescales) == core["timescales"]
@@ -265,7 +265,7 @@ def test_every_hyperparams_entry_builds_a_remaster_model(env_id):
     assert set(entry) >= {"n_timesteps", "policy", "noise_schedule_unit"}, env_id
     core = eval(entry.get("policy_kwargs", "dict()"))  # the zoo evaluates this string the same way
     arguments = {key: value for key, value in entry.items() if key not in ZOO_ONLY_KEYS | {"policy", "policy_kwargs"}}
-    arguments["buffer_size"] = 100
+    arguments["buffer_size"] = 1000  # above the rows held back (Pendulum: 200 + sequence_length)
     model = ReMASTER(entry["policy"], "Pendulum-v1", policy_kwargs={**TINY_CORE, **core}, **arguments)
     default_train_freq = inspect.signature(ReMASTER).parameters["train_freq"].default
     assert model.train_freq.frequency == arguments.pop("train_freq", default_train_freq)

@@ -49,7 +49,8 @@ class SequenceReplayBuffer(ReplayBuffer):
         are masked as if the write head were that far back, as the authors' code, which samples a
         step only once its episode's length is known. ``None`` (default): ``max_episode_steps +
         sequence_length`` (153 on the paper's task), or 0 when ``max_episode_steps`` is not known.
-        0: every stored row can be sampled.
+        0: every stored row can be sampled. It must be below ``buffer_size // n_envs``, the rows per
+        env (else nothing could ever be sampled).
     :param max_episode_steps: The env's episode limit (its ``TimeLimit``), for ``unsampled_newest=None``;
         ``ReMASTER`` passes the env's.
     """
@@ -94,6 +95,12 @@ class SequenceReplayBuffer(ReplayBuffer):
             raise ValueError(
                 f"unsampled_newest must be None (max_episode_steps + sequence_length) or an integer >= 0, "
                 f"got {unsampled_newest!r}"
+            )
+        if unsampled_newest >= buffer_size // n_envs:  # else no row is ever sampleable: training never starts
+            raise ValueError(
+                f"unsampled_newest ({unsampled_newest}, None gives max_episode_steps + sequence_length) must be "
+                f"below the rows per env, buffer_size // n_envs ({buffer_size} // {n_envs}): use a larger "
+                "buffer_size or a smaller unsampled_newest"
             )
         if buffer_size // n_envs < sequence_length:
             raise ValueError(

@@ -26,6 +26,9 @@ __all__ = ["COLOURS", "COLOUR_NAMES", "RENDER_COLOURS", "SequentialTargetsEnv", 
 #: Colour letters in observation order. The observation always lists R, G, B in this order,
 #: whatever the rewarded sequence.
 COLOURS = ("R", "G", "B")
+#: Rejected draws of one target before the placement starts over from red (at the defaults two
+#: placed targets reject a draw with probability below 0.79, so 1,000 in a row never happen there)
+MAX_PLACEMENT_ATTEMPTS = 1000
 
 _TWO_PI = 2.0 * math.pi
 _INF = math.inf
@@ -228,8 +231,9 @@ class SequentialTargetsEnv(gymnasium.Env):
             raise ValueError(f"target_area must be at most field_size ({self._field}), got {target_area!r}")
         self._min_target_distance = _finite_float(min_target_distance, "min_target_distance")
         if self._min_target_distance < 0 or self._min_target_distance >= self._target_area:
-            # Three points at pairwise distance >= d fit in a square of side d, so rejection sampling
-            # terminates; beyond that it might not.
+            # Three points at pairwise distance > d fit in a square of side above d, so rejection
+            # sampling (which starts over when the placed targets leave no room) terminates; beyond
+            # that it could not.
             raise ValueError(
                 f"min_target_distance must be in [0, target_area), got {min_target_distance!r}"
             )
@@ -370,13 +374,18 @@ class SequentialTargetsEnv(gymnasium.Env):
         side = self._target_area
         min_sq = self._min_target_distance**2
         placed: list[tuple[float, float]] = []
-        for _ in COLOURS:
-            while True:
-                u, v = rng.random(2)
-                point = (low + side * float(u), low + side * float(v))
-                if all((point[0] - p[0]) ** 2 + (point[1] - p[1]) ** 2 > min_sq for p in placed):
-                    break
-            placed.append(point)
+        attempts = 0
+        while len(placed) < len(COLOURS):
+            u, v = rng.random(2)
+            point = (low + side * float(u), low + side * float(v))
+            attempts += 1
+            if all((point[0] - p[0]) ** 2 + (point[1] - p[1]) ** 2 > min_sq for p in placed):
+                placed.append(point)
+                attempts = 0
+            elif attempts >= MAX_PLACEMENT_ATTEMPTS:
+                # Targets already placed can leave no room for the next (a central red with a distance
+                # near target_area / sqrt(2) or more): start over from red rather than loop forever
+                placed, attempts = [], 0
         return dict(zip(COLOURS, placed))
 
     def _field_coordinate(self, value: Any, name: str) -> float:

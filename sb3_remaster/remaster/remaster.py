@@ -308,6 +308,16 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
                 )
             if number:
                 setattr(self, name, float(rate))  # SB3's FloatSchedule takes a Python float, not a numpy one
+        frequency = self.train_freq[0] if isinstance(self.train_freq, tuple) else self.train_freq  # int or TrainFreq
+        if not (isinstance(frequency, (int, np.integer)) and frequency >= 1):
+            raise ValueError(f"train_freq must be an integer >= 1 or (integer >= 1, unit), got {self.train_freq!r}")
+        steps = self.gradient_steps
+        if not (isinstance(steps, (int, np.integer)) and not isinstance(steps, bool) and steps >= -1):
+            raise ValueError(f"gradient_steps must be an integer >= 0, or -1 (one per env step), got {steps!r}")
+        for name in ("critic_loss_scale", "actor_loss_scale"):
+            scale = getattr(self, name)
+            if not (isinstance(scale, (int, float, np.number)) and 0.0 <= scale < math.inf):
+                raise ValueError(f"{name} must be a finite number >= 0 (a negative one would ascend), got {scale!r}")
         if not (isinstance(self.learning_starts, (int, np.integer)) and self.learning_starts >= 0):
             raise ValueError(f"learning_starts must be an integer >= 0, got {self.learning_starts!r}")
         if not self.rho_max >= 1.0:
@@ -430,13 +440,18 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         :param neuronal_noise_decay: New decay of the neuronal noise (``None`` keeps it).
         :param noise_schedule_unit: New unit of the rates, ``"episode"`` or ``"step"`` (``None`` keeps it).
         """
+        previous = (self.action_noise_decay, self.neuronal_noise_decay, self.noise_schedule_unit)
         if action_noise_decay is not None:
             self.action_noise_decay = action_noise_decay
         if neuronal_noise_decay is not None:
             self.neuronal_noise_decay = neuronal_noise_decay
         if noise_schedule_unit is not None:
             self.noise_schedule_unit = noise_schedule_unit
-        self._check_arguments()
+        try:
+            self._check_arguments()
+        except ValueError:  # a refused value must not stay in the model for the next learn()
+            self.action_noise_decay, self.neuronal_noise_decay, self.noise_schedule_unit = previous
+            raise
         self._schedule_start_episode = self._episode_num
         self._warmup_start_timestep = self.num_timesteps
         self._apply_noise_schedules()
