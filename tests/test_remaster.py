@@ -303,6 +303,15 @@ def test_bad_arguments(kwargs, match):
         ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", **kwargs)
 
 
+def test_no_gradient_steps_and_an_empty_episode_budget():
+    model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0")
+    model.train(gradient_steps=0)  # nothing to do (SB3 calls train only with steps; a user may not)
+    assert model._n_updates == 0
+    for bad in (0, -3, 2.5):
+        with pytest.raises(ValueError, match="max_episodes must be an integer >= 1"):
+            model.set_episode_budget(0, bad)
+
+
 def test_a_refused_restart_of_the_schedules_leaves_them_as_they_were():
     model = ReMASTER("MtsrnnPolicy", "SequentialTargets-v0", action_noise_decay=1 / 3000)
     for bad in (dict(action_noise_decay=-1e-3), dict(neuronal_noise_decay=1e-3, noise_schedule_unit="steps")):

@@ -543,6 +543,8 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
 
     # ----- training --------------------------------------------------------------------------------
     def train(self, gradient_steps: int, batch_size: int = 16) -> None:
+        if gradient_steps == 0:  # nothing to update, and no statistics to log
+            return
         self.policy.set_training_mode(True)
         self._apply_noise_schedules()
         self._update_learning_rate(self.policy.critic_optimizer)
@@ -943,6 +945,8 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
         original start and size, the schedules go on as in the uninterrupted ``learn``. When
         ``learn`` stops is not changed.
         """
+        if not (isinstance(max_episodes, (int, np.integer)) and max_episodes >= 1):  # the progress divides by it
+            raise ValueError(f"max_episodes must be an integer >= 1, got {max_episodes!r}")
         self._episode_budget = (int(episodes_at_start), int(max_episodes))
 
     # ----- saving ----------------------------------------------------------------------------------
