@@ -108,6 +108,14 @@ def test_predict_recurrent_api(rnn_type):
     assert not np.allclose(stochastic[0], stochastic[1])
     mean_reward, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=2)
     assert np.isfinite(mean_reward)
+    # a state of another shape is refused, not broadcast or reshaped into the units
+    batch = np.stack([obs] * 3)
+    _, three = model.predict(batch, deterministic=True)
+    for wrong in (tuple(s.T for s in three), tuple(s[:, :1] for s in three), state):
+        if all(w.shape == s.shape for w, s in zip(wrong, three)):
+            continue  # a square state's transpose has the right shape
+        with pytest.raises(ValueError, match=r"state\[\d\] must have shape \(n_envs, \d+\)"):
+            model.predict(batch, state=wrong, deterministic=True)
 
 
 @pytest.mark.parametrize("rnn_type", ["mtsrnn", "lstm"])

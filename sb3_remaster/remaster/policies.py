@@ -619,7 +619,14 @@ class ReMASTERPolicy(BasePolicy):
         else:
             if len(state) != len(self.state_sizes):
                 raise ValueError(f"state must be a tuple of {len(self.state_sizes)} arrays, got {len(state)}")
-            state_tensors = tuple(th.as_tensor(np.asarray(s), dtype=th.float32, device=self.device) for s in state)
+            arrays = [np.asarray(s) for s in state]
+            for i, (array, size) in enumerate(zip(arrays, self.state_sizes)):
+                if array.shape != (n_envs, size):  # else it would be broadcast or scrambled without a word
+                    raise ValueError(
+                        f"state[{i}] must have shape (n_envs, {size}) = {(n_envs, size)} as predict returns it, "
+                        f"got {array.shape}"
+                    )
+            state_tensors = tuple(th.as_tensor(a, dtype=th.float32, device=self.device) for a in arrays)
         if episode_start is None:
             episode_start = np.zeros(n_envs, dtype=bool)
         starts = th.as_tensor(np.asarray(episode_start, dtype=np.float32).reshape(n_envs), device=self.device)
