@@ -93,7 +93,9 @@ class ReMASTERPolicy(BasePolicy):
         self.timescales = timescales
         self.noise_std = noise_std
         self.lr_schedule = lr_schedule
-        self.fast_backward = fast_backward
+        if not isinstance(fast_backward, (bool, np.bool_)):  # a string such as "no" would count as True
+            raise ValueError(f"fast_backward must be True or False, got {fast_backward!r}")
+        self.fast_backward = bool(fast_backward)
         self.cpu_kernels = cpu_kernels
         #: Std of the Gaussian exploration in stochastic ``predict``; the algorithm keeps it on schedule.
         self.action_std = 0.0

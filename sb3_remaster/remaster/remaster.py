@@ -318,6 +318,10 @@ class ReMASTER(NoiseSchedules, CollectionState, OffPolicyAlgorithm):
             scale = getattr(self, name)
             if not (isinstance(scale, (int, float, np.number)) and 0.0 <= scale < math.inf):
                 raise ValueError(f"{name} must be a finite number >= 0 (a negative one would ascend), got {scale!r}")
+        for name in ("pass_b_from_stored_state", "single_value"):  # a string such as "False" would count as True
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+            setattr(self, name, bool(getattr(self, name)))
         if not (isinstance(self.learning_starts, (int, np.integer)) and self.learning_starts >= 0):
             raise ValueError(f"learning_starts must be an integer >= 0, got {self.learning_starts!r}")
         if not self.rho_max >= 1.0:
