@@ -96,16 +96,16 @@ class SequenceReplayBuffer(ReplayBuffer):
                 f"unsampled_newest must be None (max_episode_steps + sequence_length) or an integer >= 0, "
                 f"got {unsampled_newest!r}"
             )
+        if buffer_size // n_envs < sequence_length:
+            raise ValueError(
+                f"buffer_size ({buffer_size}) must hold at least one window of sequence_length "
+                f"({sequence_length}) steps per env (n_envs={n_envs}): use buffer_size >= {sequence_length * n_envs}"
+            )
         if unsampled_newest >= buffer_size // n_envs:  # else no row is ever sampleable: training never starts
             raise ValueError(
                 f"unsampled_newest ({unsampled_newest}, None gives max_episode_steps + sequence_length) must be "
                 f"below the rows per env, buffer_size // n_envs ({buffer_size} // {n_envs}): use a larger "
                 "buffer_size or a smaller unsampled_newest"
-            )
-        if buffer_size // n_envs < sequence_length:
-            raise ValueError(
-                f"buffer_size ({buffer_size}) must hold at least one window of sequence_length "
-                f"({sequence_length}) steps per env (n_envs={n_envs}): use buffer_size >= {sequence_length * n_envs}"
             )
         super().__init__(
             buffer_size,
